@@ -1,0 +1,1 @@
+"""pickcell vision agent: frame sources, colour/ArUco detection, pose, filter, Zenoh publishing."""

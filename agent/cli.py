@@ -1,0 +1,180 @@
+"""`pickcell`: the command line of the cell. Each command's logic lives in its own module
+(`run_*` functions callable from tests); this file only maps flags onto them, importing lazily so
+that `pickcell --help` stays fast.
+
+Logs go to stderr, data (JSON lines) to stdout. A user error prints one line on stderr and exits 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from schemas.errors import PickcellError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="pickcell: vision-guided pick-and-load for robot cells.")
+schemas_app = typer.Typer(no_args_is_help=True, help="Message schemas.")
+calibrate_app = typer.Typer(no_args_is_help=True, help="Calibration: linear per-axis, camera intrinsics, hand-eye.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: print the figures the issues ask for.")
+app.add_typer(schemas_app, name="schemas")
+app.add_typer(calibrate_app, name="calibrate")
+app.add_typer(bench_app, name="bench")
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="Cell config (TOML).")]
+ConnectOpt = Annotated[list[str] | None, typer.Option("--connect", "-e", help="Zenoh endpoint (repeatable).")]
+
+
+@app.callback()
+def _root(verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More logs (stderr).")] = 0,
+          quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")] = False) -> None:
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose + 1, 2)]
+    logging.basicConfig(level=level, stream=sys.stderr, force=True,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+# ----------------------------------------------------------------------------- schemas
+
+
+@schemas_app.command("export")
+def schemas_export(directory: Annotated[Path, typer.Argument(help="Where to write *.schema.json.")]) -> None:
+    """Write the JSON Schema of every message, for consumers in other languages."""
+    from schemas.export import export_schemas
+
+    for path in export_schemas(directory):
+        typer.echo(str(path))
+
+
+@app.command("check-config")
+def check_config(config: Annotated[Path, typer.Argument(help="Cell config (TOML) to validate.")]) -> None:
+    """Validate a cell config; print the resolved config as JSON on stdout."""
+    from schemas.config import load_config
+
+    typer.echo(load_config(config).model_dump_json())
+
+
+# ----------------------------------------------------------------------------- vision
+
+
+@app.command()
+def detect(
+    images: Annotated[list[Path], typer.Argument(help="Image files.")],
+    config: ConfigOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="One DetectionFrame JSON line per image.")] = False,
+    annotate: Annotated[Path | None, typer.Option("--annotate", help="Write annotated images here.")] = None,
+) -> None:
+    """Detect the configured objects in image files."""
+    from agent.detect_cmd import run_detect
+
+    raise typer.Exit(run_detect(images, config, json_out=json_out, annotate_dir=annotate))
+
+
+@app.command()
+def vision(
+    config: ConfigOpt = None,
+    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | folder:PATH")] = None,
+    connect: ConnectOpt = None,
+    preview_dir: Annotated[Path | None, typer.Option("--preview-dir", help="Save annotated previews here.")] = None,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+) -> None:
+    """Run the vision agent: publish DetectionFrames on pickcell/{cell_id}/vision/detections."""
+    from agent.node import run_vision
+
+    run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames)
+
+
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="Endpoint to listen on (repeatable).")] = None,
+    connect: ConnectOpt = None,
+    zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="A zenoh JSON5 config file (TLS, ACL).")] = None,
+) -> None:
+    """Run a Zenoh router until SIGINT/SIGTERM."""
+    from agent.router import run_router
+
+    run_router(listen or ["tcp/127.0.0.1:7447"], connect or [], zenoh_config)
+
+
+@app.command("eval")
+def eval_cmd(
+    config: ConfigOpt = None,
+    dataset: Annotated[Path | None, typer.Option(help="Folder of images + truth.csv.")] = None,
+    synthetic: Annotated[int | None, typer.Option(help="Evaluate on N synthetic scenes.")] = None,
+    mode: Annotated[str, typer.Option(help="camera | workspace (synthetic only).")] = "camera",
+    seed: Annotated[int, typer.Option(help="Random seed of the synthetic scenes.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the tables as one JSON line.")] = False,
+) -> None:
+    """Accuracy tables of the seeds (000 Table 1, 001 Table 2)."""
+    from agent.evaluate import run_eval
+
+    raise typer.Exit(run_eval(config, dataset=dataset, synthetic=synthetic, mode=mode, seed=seed, json_out=json_out))
+
+
+@calibrate_app.command("linear")
+def calibrate_linear(
+    csv: Annotated[Path, typer.Argument(help="CSV with columns true,measured.")],
+    axis: Annotated[str, typer.Option(help="x | y | z")],
+    config: ConfigOpt = None,
+    plot: Annotated[Path | None, typer.Option(help="Where to save the plot (default: next to the CSV).")] = None,
+) -> None:
+    """Fit seed equation (2), x = (y − d)/k, and write k and d into the config."""
+    from agent.calibration import run_calibrate_linear
+
+    run_calibrate_linear(csv, axis, config, plot)
+
+
+@calibrate_app.command("camera")
+def calibrate_camera(
+    images: Annotated[list[Path], typer.Argument(help="Checkerboard images.")],
+    board: Annotated[str, typer.Option(help="Inner corners, COLSxROWS, e.g. 9x6.")],
+    square_m: Annotated[float, typer.Option("--square-m", help="Square side in metres.")],
+    config: ConfigOpt = None,
+) -> None:
+    """Calibrate the intrinsics from checkerboard images; write fx, fy, cx, cy, dist."""
+    from agent.calibration import run_calibrate_camera
+
+    run_calibrate_camera(images, board, square_m, config)
+
+
+@bench_app.command("vision")
+def bench_vision(
+    frames: Annotated[int, typer.Option(help="Frames per resolution.")] = 300,
+    config: ConfigOpt = None,
+) -> None:
+    """Per-frame latency at 640x480 and 1280x720 against the bare seed pipeline."""
+    from agent.bench import run_bench_vision
+
+    run_bench_vision(frames, config)
+
+
+# ----------------------------------------------------------------------------- robot
+
+
+@app.command("mock-ur")
+def mock_ur(
+    host: Annotated[str, typer.Option(help="Address to serve on (127.0.0.x).")] = "127.0.0.1",
+    config: ConfigOpt = None,
+    faults: Annotated[str | None, typer.Option(help="Fault spec, e.g. 'pstop_next_move'.")] = None,
+    control_port: Annotated[int, typer.Option(help="Port of the mock's own control API (world, faults).")] = 30100,
+) -> None:
+    """Serve a mock UR e-Series controller (dashboard, script ports, RTDE) until SIGINT/SIGTERM."""
+    from robot.mock_ur.server import run_mock_ur
+
+    run_mock_ur(host, config, faults, control_port)
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and exit code 2."""
+    try:
+        app()  # standalone: typer/click handle usage errors (exit 2) and ^C themselves
+    except PickcellError as e:
+        print(f"pickcell: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""pickcell robot side: robot agent, ur_rtde driver, mock UR controller."""

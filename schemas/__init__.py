@@ -1,0 +1,1 @@
+"""pickcell message and config models, key expressions and the bus boundary."""

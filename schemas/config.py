@@ -1,0 +1,448 @@
+"""The cell configuration: TOML tables mapped 1:1 onto frozen pydantic models.
+
+Every table forbids unknown keys, so a typo (`widht_m`) is an error that names the key. Errors
+name the key path and the value received (see `load_config`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from schemas.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+Vec3 = tuple[float, float, float]
+Pose6 = tuple[float, float, float, float, float, float]
+Matrix4 = tuple[
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+]
+IDENTITY4: Matrix4 = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+def check_transform(value: Matrix4, name: str) -> Matrix4:
+    """A 4x4 homogeneous transform: orthonormal rotation (det +1), last row [0, 0, 0, 1]."""
+    T = np.asarray(value, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must be 4x4, got shape {T.shape}")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{name} rotation part is not a proper rotation (orthonormal, det +1)")
+    return value
+
+
+# ----------------------------------------------------------------------------- vision
+
+
+class CellSection(Section):
+    id: str = Field(default="cell-1", pattern=r"^[A-Za-z0-9_.\-]+$")
+
+
+class CameraConfig(Section):
+    """Pinhole intrinsics in px of the image as captured; `dist` in OpenCV order k1 k2 p1 p2 k3."""
+
+    id: str = Field(default="cam-1", pattern=r"^[A-Za-z0-9_.\-]+$")
+    width: int = Field(default=1280, gt=0)
+    height: int = Field(default=720, gt=0)
+    fx: float = Field(default=1000.0, gt=0)
+    fy: float = Field(default=1000.0, gt=0)
+    cx: float = 640.0
+    cy: float = 360.0
+    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @field_validator("dist")
+    @classmethod
+    def _dist_len(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if len(v) not in (4, 5, 8, 12, 14):
+            raise ValueError(f"dist needs 4, 5, 8, 12 or 14 coefficients (OpenCV order), got {len(v)}")
+        return v
+
+    def camera_matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def dist_coeffs(self) -> np.ndarray:
+        return np.asarray(self.dist, dtype=float)
+
+
+HsvRange = tuple[int, int, int, int, int, int]
+
+
+class ObjectSpec(Section):
+    """One object to find. `width_m`/`height_m` are the real size of the face the camera sees."""
+
+    name: str = Field(min_length=1)
+    width_m: float = Field(gt=0)
+    height_m: float = Field(gt=0)
+    hsv: tuple[HsvRange, ...] = Field(min_length=1)
+    z_range_m: tuple[float, float] | None = None
+    shape: Literal["cylinder", "box"] | None = None  # default: cylinder if width == height
+    thickness_m: float = Field(default=0.02, gt=0)  # extent below the seen face (side wall, grasp)
+    color_bgr: tuple[int, int, int] | None = None  # rendering colour in the synthetic camera
+
+    @field_validator("hsv")
+    @classmethod
+    def _hsv_ranges(cls, v: tuple[HsvRange, ...]) -> tuple[HsvRange, ...]:
+        for i, r in enumerate(v):
+            h_lo, s_lo, v_lo, h_hi, s_hi, v_hi = r
+            for name, x, top in (("h", h_lo, 179), ("h", h_hi, 179), ("s", s_lo, 255), ("s", s_hi, 255),
+                                 ("v", v_lo, 255), ("v", v_hi, 255)):
+                if not 0 <= x <= top:
+                    raise ValueError(f"range {i}: {name} = {x} is outside the OpenCV scale 0..{top} (got {list(r)})")
+            if h_lo > h_hi or s_lo > s_hi or v_lo > v_hi:
+                raise ValueError(
+                    f"range {i} is inverted (lo > hi) (got {list(r)}); for red, give two ranges "
+                    "[[0,s,v,10,255,255],[170,s,v,179,255,255]] instead of wrapping"
+                )
+        return v
+
+    @field_validator("z_range_m")
+    @classmethod
+    def _z_range(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not 0 < v[0] < v[1]:
+            raise ValueError(f"z_range_m must be [near, far] with 0 < near < far, got {list(v)}")
+        return v
+
+    @property
+    def resolved_shape(self) -> Literal["cylinder", "box"]:
+        if self.shape is not None:
+            return self.shape
+        return "cylinder" if math.isclose(self.width_m, self.height_m, rel_tol=1e-6) else "box"
+
+
+class Marker(Section):
+    id: int = Field(ge=0)
+    x_m: float
+    y_m: float
+
+
+class WorkspaceConfig(Section):
+    """ArUco-marked workspace: marker centres in workspace metres; +z = x × y."""
+
+    aruco_dict: str = "DICT_4X4_50"
+    markers: tuple[Marker, ...] = Field(min_length=4)
+    surface_offset_m: float = 0.0
+    marker_size_m: float = Field(default=0.04, gt=0)  # printed side length (synthetic camera, pose checks)
+
+    @field_validator("aruco_dict")
+    @classmethod
+    def _dict_name(cls, v: str) -> str:
+        import cv2
+
+        if not v.startswith("DICT_") or not hasattr(cv2.aruco, v):
+            raise ValueError(f"unknown ArUco dictionary {v!r} (e.g. DICT_4X4_50, DICT_5X5_100)")
+        return v
+
+    @field_validator("markers")
+    @classmethod
+    def _unique_ids(cls, v: tuple[Marker, ...]) -> tuple[Marker, ...]:
+        ids = [m.id for m in v]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"marker ids must be unique, got {ids}")
+        return v
+
+
+class DetectorConfig(Section):
+    """Colour detector tuning (px)."""
+
+    morph_kernel_px: int = Field(default=3, ge=1)
+    erode_iterations: int = Field(default=1, ge=0)
+    dilate_iterations: int = Field(default=1, ge=0)
+    min_area_px: float = Field(default=80.0, ge=0)
+    max_aspect_error: float = Field(default=0.25, ge=0)  # |measured w/h − configured w/h| / configured
+    min_confidence: float = Field(default=0.3, ge=0, le=1)
+
+
+class FilterConfig(Section):
+    """Temporal filter: median over the last `window` frames; settled once the spread is small."""
+
+    window: int = Field(default=10, ge=1)
+    settle_tol_m: float = Field(default=0.001, gt=0)
+    settle_tol_rad: float = Field(default=0.02, gt=0)
+    gate_m: float = Field(default=0.02, gt=0)  # a detection within this of a track continues it
+    max_missed_frames: int = Field(default=5, ge=0)
+
+
+class AxisCalibration(Section):
+    """Seed equation (2): true = (measured − d) / k."""
+
+    k: float = 1.0
+    d: float = 0.0
+
+    @field_validator("k")
+    @classmethod
+    def _k_nonzero(cls, v: float) -> float:
+        if v == 0:
+            raise ValueError("k must not be 0")
+        return v
+
+
+class CalibrationConfig(Section):
+    x: AxisCalibration = AxisCalibration()
+    y: AxisCalibration = AxisCalibration()
+    z: AxisCalibration = AxisCalibration()
+
+
+class SyntheticObject(Section):
+    """An object placed in the synthetic scene (workspace/table frame: metres, yaw rad)."""
+
+    name: str
+    x_m: float
+    y_m: float
+    yaw_rad: float = 0.0
+
+
+class SyntheticConfig(Section):
+    """The synthetic camera: where it is and what it sees (the simulation's ground truth).
+
+    `T_table_camera` maps camera points into the table frame (table plane z = 0, +z up towards
+    the camera).
+    """
+
+    T_table_camera: Matrix4 = (
+        (1.0, 0.0, 0.0, 0.0),
+        (0.0, -1.0, 0.0, 0.0),
+        (0.0, 0.0, -1.0, 0.69),
+        (0.0, 0.0, 0.0, 1.0),
+    )
+    table_bgr: tuple[int, int, int] = (170, 170, 170)
+    noise_std: float = Field(default=2.0, ge=0)
+    light_gradient: float = Field(default=0.15, ge=0, le=1)
+    rate_hz: float = Field(default=30.0, gt=0)
+    seed: int = 0
+    scene: tuple[SyntheticObject, ...] = ()
+
+    @field_validator("T_table_camera")
+    @classmethod
+    def _T(cls, v: Matrix4) -> Matrix4:
+        return check_transform(v, "T_table_camera")
+
+
+class VisionConfig(Section):
+    source: str = "synthetic"  # synthetic | device:N | file:PATH | folder:PATH
+    max_rate_hz: float = Field(default=30.0, gt=0)
+    preview_hz: float = Field(default=2.0, ge=0, le=2.0)
+    camera_retry_max_s: float = Field(default=5.0, gt=0)
+
+
+# ----------------------------------------------------------------------------- robot
+
+
+class RobotConfig(Section):
+    """The arm and how the agent drives it. Speeds in m/s, m/s², rad/s, rad/s²."""
+
+    host: str = "127.0.0.1"
+    speed_mps: float = Field(default=0.25, gt=0, le=1.0)
+    accel_mps2: float = Field(default=1.2, gt=0, le=5.0)
+    joint_speed_radps: float = Field(default=1.05, gt=0, le=3.14)
+    joint_accel_radps2: float = Field(default=1.4, gt=0, le=10.0)
+    reduced_speed_factor: float = Field(default=0.25, gt=0, le=1.0)  # after any stop or reset
+    tcp_offset_pose: Pose6 = (0.0, 0.0, 0.15, 0.0, 0.0, 0.0)  # flange -> grasp point, [x,y,z,rx,ry,rz]
+    payload_kg: float = Field(default=0.2, ge=0)
+    home_q_rad: Pose6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+    watchdog_min_hz: float = Field(default=10.0, gt=0)
+    auto_unlock_protective_stop: bool = False
+    move_timeout_s: float = Field(default=30.0, gt=0)
+    state_rate_hz: float = Field(default=10.0, gt=0)
+
+
+class HandEyeConfig(Section):
+    T_base_camera: Matrix4 = IDENTITY4
+    T_base_workspace: Matrix4 = IDENTITY4
+
+    @field_validator("T_base_camera", "T_base_workspace")
+    @classmethod
+    def _T(cls, v: Matrix4, info: Any) -> Matrix4:
+        return check_transform(v, info.field_name)
+
+
+class PickConfig(Section):
+    zone_min_m: Vec3 = (-0.6, -0.6, -0.05)
+    zone_max_m: Vec3 = (0.6, 0.6, 0.40)
+    approach_height_m: float = Field(default=0.10, gt=0)
+    grasp_depth_m: float = 0.0
+    max_detection_age_s: float = Field(default=1.0, gt=0)
+    min_confidence: float = Field(default=0.5, ge=0, le=1)
+    detection_timeout_s: float = Field(default=10.0, gt=0)
+    journal_path: str = "pickcell-jobs.sqlite3"
+
+    @model_validator(mode="after")
+    def _zone(self) -> PickConfig:
+        for axis, lo, hi in zip("xyz", self.zone_min_m, self.zone_max_m, strict=True):
+            if not lo < hi:
+                raise ValueError(f"zone_min_m must be below zone_max_m on every axis, got {axis}: {lo} >= {hi}")
+        return self
+
+
+class GripperConfig(Section):
+    """Digital IO bits: 0-7 standard, 8-15 configurable, 16-17 tool (as in actual_digital_*_bits)."""
+
+    close_output_bit: int = Field(default=16, ge=0, le=17)
+    held_input_bit: int = Field(default=16, ge=0, le=17)
+    close_timeout_s: float = Field(default=2.0, gt=0)
+
+
+class MillConfig(Section):
+    """The CNC mill's handshake on digital IO (bit numbering as in GripperConfig) and its waypoints."""
+
+    door_open_output_bit: int = Field(default=0, ge=0, le=17)  # robot asks: open (1) / close (0) the door
+    vise_clamp_output_bit: int = Field(default=1, ge=0, le=17)
+    cycle_start_output_bit: int = Field(default=2, ge=0, le=17)
+    door_open_input_bit: int = Field(default=0, ge=0, le=17)
+    door_closed_input_bit: int = Field(default=1, ge=0, le=17)
+    vise_clamped_input_bit: int = Field(default=2, ge=0, le=17)
+    busy_input_bit: int = Field(default=3, ge=0, le=17)
+    cycle_complete_input_bit: int = Field(default=4, ge=0, le=17)
+    waypoints_pose: tuple[Pose6, ...] = ((0.0, -0.45, 0.35, 3.14159, 0.0, 0.0),)
+    vise_pose: Pose6 = (0.15, -0.55, 0.12, 3.14159, 0.0, 0.0)
+    door_timeout_s: float = Field(default=10.0, gt=0)
+    step_timeout_s: float = Field(default=10.0, gt=0)
+    cycle_timeout_s: float = Field(default=60.0, gt=0)
+
+
+class MockConfig(Section):
+    """The mock controller's world: timings and safety limits (used by `pickcell mock-ur`)."""
+
+    controller_version: str = "5.11.1.108318"
+    serial_number: str = "20235500001"
+    safety_min_m: Vec3 = (-0.9, -0.9, -0.10)
+    safety_max_m: Vec3 = (0.9, 0.9, 1.0)
+    gripper_close_s: float = Field(default=0.2, ge=0)
+    grasp_tolerance_m: float = Field(default=0.004, gt=0)
+    door_move_s: float = Field(default=0.5, ge=0)
+    clamp_s: float = Field(default=0.3, ge=0)
+    cycle_s: float = Field(default=1.0, ge=0)
+    speed_scale: float = Field(default=1.0, gt=0)  # > 1 runs the motion faster than real time
+
+
+# ----------------------------------------------------------------------------- bus
+
+
+class TlsConfig(Section):
+    root_ca_certificate: str
+    connect_certificate: str | None = None
+    connect_private_key: str | None = None
+    enable_mtls: bool = True
+    verify_name_on_connect: bool = True
+
+
+class ZenohConfig(Section):
+    mode: Literal["client", "peer"] = "client"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    tls: TlsConfig | None = None
+
+
+# ----------------------------------------------------------------------------- the cell
+
+
+class CellConfig(Section):
+    cell: CellSection = CellSection()
+    camera: CameraConfig = CameraConfig()
+    objects: tuple[ObjectSpec, ...] = Field(default=(), min_length=0)
+    workspace: WorkspaceConfig | None = None
+    detector: DetectorConfig = DetectorConfig()
+    filter: FilterConfig = FilterConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    synthetic: SyntheticConfig = SyntheticConfig()
+    vision: VisionConfig = VisionConfig()
+    robot: RobotConfig = RobotConfig()
+    handeye: HandEyeConfig = HandEyeConfig()
+    pick: PickConfig = PickConfig()
+    gripper: GripperConfig = GripperConfig()
+    mill: MillConfig = MillConfig()
+    mock: MockConfig = MockConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+
+    @model_validator(mode="after")
+    def _names(self) -> CellConfig:
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"objects: names must be unique, got {names}")
+        for s in self.synthetic.scene:
+            if s.name not in names:
+                raise ValueError(f"synthetic.scene: object {s.name!r} is not among objects {names}")
+        return self
+
+    def object(self, name: str) -> ObjectSpec:
+        for o in self.objects:
+            if o.name == name:
+                return o
+        raise KeyError(name)
+
+
+def _loc(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _value_at(data: Any, loc: tuple[int | str, ...]) -> Any:
+    cur = data
+    for part in loc:
+        try:
+            cur = cur[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return cur
+
+
+def format_validation_error(err: ValidationError, data: Any, source: str) -> str:
+    """One line naming each bad key and the value it got."""
+    parts = []
+    for e in err.errors():
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+        key = _loc(loc)
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            parts.append(f"{key}: unknown key (got {e.get('input')!r})")
+        elif e["type"] == "missing":
+            parts.append(f"{key}: required key is missing")
+        else:
+            got = _value_at(data, loc) if loc else e.get("input")
+            parts.append(f"{key}: {msg} (got {got!r})")
+    return f"invalid config {source}: " + "; ".join(parts)
+
+
+def parse_config(data: dict[str, Any], source: str = "<dict>") -> CellConfig:
+    try:
+        return CellConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, data, source)) from None
+
+
+def load_config(path: str | Path | None) -> CellConfig:
+    """Load and validate a cell config; `None` gives the built-in defaults (no objects)."""
+    if path is None:
+        return CellConfig()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config {p} is not valid TOML: {e}") from None
+    cfg = parse_config(data, str(p))
+    log.debug("loaded config %s: %s", p, cfg.model_dump_json())
+    return cfg

@@ -1,0 +1,26 @@
+"""JSON Schema export of every wire message (`pickcell schemas export DIR`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from schemas.cell import DeliveryEvent, JobStatus
+from schemas.robot import RobotState
+from schemas.vision import DetectionFrame
+
+MESSAGES: tuple[type[BaseModel], ...] = (DetectionFrame, DeliveryEvent, JobStatus, RobotState)
+
+
+def export_schemas(directory: Path) -> list[Path]:
+    directory.mkdir(parents=True, exist_ok=True)
+    out = []
+    for model in MESSAGES:
+        path = directory / f"{model.__name__}.schema.json"
+        schema = model.model_json_schema(mode="serialization")
+        schema["$id"] = f"https://pickcell.dev/schemas/v1/{model.__name__}.schema.json"
+        path.write_text(json.dumps(schema, indent=2) + "\n", encoding="utf-8")
+        out.append(path)
+    return out
