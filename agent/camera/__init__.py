@@ -1,0 +1,1 @@
+"""Frame sources behind one interface (`FrameSource`): OpenCV camera, image folder, synthetic camera."""
