@@ -1,0 +1,93 @@
+"""The AMR side of a delivery: publish a DeliveryEvent until the robot agent acknowledges it.
+
+Acknowledgement protocol: the robot agent answers every DeliveryEvent (first or repeated) with the
+current JobStatus of that delivery's job on `pickcell/{cell_id}/jobs/{job_id}`; jobs are
+idempotent by `delivery_id`. So the sender re-publishes the same event (same `delivery_id`) every
+`retry_s` until it sees a JobStatus carrying that `delivery_id`. A router restart in between can
+lose a publication (zenoh drops puts while the router is down, silently) but neither drops the
+delivery (it is re-sent) nor duplicates the job (the agent deduplicates).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+
+from schemas import keys
+from schemas.base import now_ns
+from schemas.bus import Bus
+from schemas.cell import DeliveryEvent, JobStatus
+from schemas.errors import PickcellError
+
+log = logging.getLogger(__name__)
+
+
+class DeliveryNotAcknowledged(PickcellError):
+    pass
+
+
+class DeliveryTracker:
+    """Follows every JobStatus of one cell; `deliver()` sends an event until it is acknowledged."""
+
+    def __init__(self, bus: Bus, cell_id: str, on_status: Callable[[JobStatus], None] | None = None) -> None:
+        self._bus = bus
+        self.cell_id = cell_id
+        self._cond = threading.Condition()
+        self.latest: dict[str, JobStatus] = {}  # delivery_id -> newest status seen
+        self.history: dict[str, list[JobStatus]] = {}  # delivery_id -> every status, in arrival order
+        self._on_status = on_status
+        self._sub = bus.subscribe(keys.jobs_wildcard(cell_id), JobStatus, self._status)
+
+    def _status(self, st: JobStatus) -> None:
+        with self._cond:
+            prev = self.latest.get(st.delivery_id)
+            hist = self.history.setdefault(st.delivery_id, [])
+            if not hist or hist[-1].state != st.state or hist[-1].stamp_ns != st.stamp_ns:
+                hist.append(st)
+            if prev is None or st.stamp_ns >= prev.stamp_ns:
+                self.latest[st.delivery_id] = st
+            self._cond.notify_all()
+        if self._on_status is not None:
+            self._on_status(st)
+
+    def deliver(self, delivery_id: str, *, label: str | None = None, amr_id: str | None = "amr-sim",
+                retry_s: float = 0.5, timeout_s: float = 30.0) -> JobStatus:
+        """Publish the event until a JobStatus for it arrives; return that status."""
+        event = DeliveryEvent(cell_id=self.cell_id, stamp_ns=now_ns(), delivery_id=delivery_id,
+                              label=label, amr_id=amr_id)
+        key = keys.delivery_key(self.cell_id)
+        deadline_ns = now_ns() + int(timeout_s * 1e9)
+        sends = 0
+        with self._cond:
+            while delivery_id not in self.latest:
+                if now_ns() > deadline_ns:
+                    raise DeliveryNotAcknowledged(
+                        f"delivery {delivery_id} on cell {self.cell_id} not acknowledged after {timeout_s} s "
+                        f"({sends} publications): is `pickcell robot` running for this cell?")
+                self._cond.release()
+                try:
+                    self._bus.publish(key, event, reliable=True)
+                finally:
+                    self._cond.acquire()
+                sends += 1
+                if sends > 1:
+                    log.info("delivery %s re-sent (%d)", delivery_id, sends)
+                self._cond.wait(retry_s)
+            return self.latest[delivery_id]
+
+    def wait_terminal(self, delivery_id: str, timeout_s: float) -> JobStatus | None:
+        """Block until that delivery's job reaches loaded, failed or rejected (or the timeout)."""
+        deadline_ns = now_ns() + int(timeout_s * 1e9)
+        with self._cond:
+            while True:
+                st = self.latest.get(delivery_id)
+                if st is not None and st.state.terminal:
+                    return st
+                left_s = (deadline_ns - now_ns()) / 1e9
+                if left_s <= 0:
+                    return st
+                self._cond.wait(min(left_s, 0.5))
+
+    def close(self) -> None:
+        self._sub.undeclare()
