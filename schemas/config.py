@@ -234,10 +234,24 @@ class SyntheticConfig(Section):
 
 
 class VisionConfig(Section):
-    source: str = "synthetic"  # synthetic | device:N | file:PATH | folder:PATH
-    max_rate_hz: float = Field(default=30.0, gt=0)
-    preview_hz: float = Field(default=2.0, ge=0, le=2.0)
-    camera_retry_max_s: float = Field(default=5.0, gt=0)
+    """The vision agent (`pickcell vision`): its frame source, rates and camera retry back-off."""
+
+    source: str = "synthetic"  # synthetic | device:N | file:PATH | stream:URL | folder:PATH
+    max_rate_hz: float = Field(default=30.0, gt=0)  # frames processed per second, at most
+    preview_hz: float = Field(default=2.0, ge=0, le=2.0)  # JPEG previews per second; 0 = none
+    preview_jpeg_quality: int = Field(default=80, ge=10, le=100)
+    preview_keep: int = Field(default=100, ge=1)  # --preview-dir keeps the newest N files
+    camera_retry_initial_s: float = Field(default=0.1, gt=0)  # back-off doubles from this ...
+    camera_retry_max_s: float = Field(default=5.0, gt=0)  # ... up to this
+    loop_source: bool = False  # reopen a finite source (video file, folder) when it ends
+    outbox_size: int = Field(default=8, ge=1)  # frames waiting for the bus; the oldest is dropped
+
+    @model_validator(mode="after")
+    def _retry(self) -> VisionConfig:
+        if self.camera_retry_initial_s > self.camera_retry_max_s:
+            raise ValueError(f"camera_retry_initial_s must not exceed camera_retry_max_s, got "
+                             f"{self.camera_retry_initial_s} > {self.camera_retry_max_s}")
+        return self
 
 
 # ----------------------------------------------------------------------------- robot
@@ -330,6 +344,26 @@ class MockConfig(Section):
     speed_scale: float = Field(default=1.0, gt=0)  # > 1 runs the motion faster than real time
 
 
+# ----------------------------------------------------------------------------- simulation
+
+
+class SimConfig(Section):
+    """`pickcell sim`: where the simulated mobile robot drops parts (base frame) and how long a job may take."""
+
+    delivery_zone_min_m: tuple[float, float] = (0.28, -0.12)
+    delivery_zone_max_m: tuple[float, float] = (0.48, 0.12)
+    label: str | None = None  # object delivered; default: the first configured object
+    job_timeout_s: float = Field(default=120.0, gt=0)
+    ack_timeout_s: float = Field(default=60.0, gt=0)
+
+    @model_validator(mode="after")
+    def _zone(self) -> SimConfig:
+        for axis, lo, hi in zip("xy", self.delivery_zone_min_m, self.delivery_zone_max_m, strict=True):
+            if not lo < hi:
+                raise ValueError(f"delivery_zone_min_m must be below delivery_zone_max_m, got {axis}: {lo} >= {hi}")
+        return self
+
+
 # ----------------------------------------------------------------------------- bus
 
 
@@ -369,6 +403,7 @@ class CellConfig(Section):
     mill: MillConfig = MillConfig()
     mock: MockConfig = MockConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")
     def _names(self) -> CellConfig:
