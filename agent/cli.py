@@ -151,6 +151,21 @@ def bench_vision(
     run_bench_vision(frames, config)
 
 
+@bench_app.command("e2e")
+def bench_e2e(
+    config: ConfigOpt = None,
+    frames: Annotated[int, typer.Option(help="Frames for the capture-to-robot latency.")] = 300,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds per router-load run.")] = 5.0,
+    cells: Annotated[str, typer.Option(help="Comma-separated K values for the router load.")] = "1,4,16",
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON line.")] = False,
+) -> None:
+    """Frame capture -> detection at a router client (p50, p99) and router load with K cells at 30 Hz."""
+    from agent.bench_e2e import run_bench_e2e
+
+    run_bench_e2e(config, frames=frames, duration_s=duration_s,
+                  cells=tuple(int(c) for c in cells.split(",") if c.strip()), json_out=json_out)
+
+
 # ----------------------------------------------------------------------------- robot
 
 
