@@ -1,0 +1,82 @@
+"""`open_source(spec, cfg)`: build a FrameSource from a source spec string.
+
+Specs: `synthetic` (the configured synthetic scene), `device:N` (camera index N),
+`file:PATH` (a video file), `stream:URL` (an RTSP/HTTP stream; `file:` with a `://` URL works
+too), `folder:PATH` (the images of a folder, in name order).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from agent.camera.base import FrameSource
+from schemas.config import CellConfig
+from schemas.errors import CameraError
+
+SPEC_HELP = "synthetic | device:N | file:PATH | stream:URL | folder:PATH"
+
+
+def _synthetic(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.synthetic import SyntheticCamera
+
+    return SyntheticCamera(cfg)
+
+
+def _device(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.opencv import OpenCvCamera
+
+    try:
+        index = int(arg)
+    except ValueError:
+        raise CameraError(f"bad source 'device:{arg}': N must be a camera index (0, 1, ...)") from None
+    if index < 0:
+        raise CameraError(f"bad source 'device:{arg}': N must be >= 0")
+    return OpenCvCamera(index, width=cfg.camera.width, height=cfg.camera.height)
+
+
+def _file(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.opencv import OpenCvCamera
+
+    return OpenCvCamera(arg)
+
+
+def _stream(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.opencv import OpenCvCamera
+
+    if "://" not in arg:
+        raise CameraError(f"bad source 'stream:{arg}': give a URL such as rtsp://host:554/stream")
+    return OpenCvCamera(arg)
+
+
+def _folder(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.files import ImageFolder
+
+    return ImageFolder(Path(arg), loop=cfg.vision.loop_source)
+
+
+_KINDS: dict[str, Callable[[str, CellConfig], FrameSource]] = {
+    "device": _device, "file": _file, "stream": _stream, "folder": _folder,
+}
+
+
+def parse_spec(spec: str) -> tuple[str, str]:
+    """Split and check a spec: ('synthetic', '') or (kind, argument). Raises `CameraError`."""
+    spec = (spec or "").strip()
+    if spec == "synthetic":
+        return "synthetic", ""
+    kind, sep, arg = spec.partition(":")
+    if not sep or kind not in _KINDS:
+        raise CameraError(f"bad source {spec!r}: use {SPEC_HELP}")
+    if not arg:
+        raise CameraError(f"bad source {spec!r}: {kind}: needs a value ({SPEC_HELP})")
+    return kind, arg
+
+
+def open_source(spec: str, cfg: CellConfig) -> FrameSource:
+    """Open the frame source `spec` names. Raises `CameraError` for a bad spec or a source that
+    does not open (a missing file or folder, a camera index with no camera)."""
+    kind, arg = parse_spec(spec)
+    if kind == "synthetic":
+        return _synthetic(arg, cfg)
+    return _KINDS[kind](arg, cfg)
