@@ -84,7 +84,7 @@ def detect(
 @app.command()
 def vision(
     config: ConfigOpt = None,
-    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | folder:PATH")] = None,
+    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | stream:URL | folder:PATH")] = None,
     connect: ConnectOpt = None,
     preview_dir: Annotated[Path | None, typer.Option("--preview-dir", help="Save annotated previews here.")] = None,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
@@ -93,6 +93,19 @@ def vision(
     from agent.node import run_vision
 
     run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames)
+
+
+@app.command()
+def grab(
+    out: Annotated[Path, typer.Option("--out", help="Folder for the PNG files.")],
+    config: ConfigOpt = None,
+    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | stream:URL | folder:PATH")] = None,
+    count: Annotated[int, typer.Option(help="Frames to save.")] = 1,
+) -> None:
+    """Save frames from a source as PNG files (e.g. checkerboard views for calibrate camera)."""
+    from agent.grab import run_grab
+
+    run_grab(config, source, out, count)
 
 
 @app.command()

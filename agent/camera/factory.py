@@ -20,7 +20,7 @@ SPEC_HELP = "synthetic | device:N | file:PATH | stream:URL | folder:PATH"
 def _synthetic(arg: str, cfg: CellConfig) -> FrameSource:
     from agent.camera.synthetic import SyntheticCamera
 
-    return SyntheticCamera(cfg)
+    return SyntheticCamera(cfg, pace=True)  # frames at synthetic.rate_hz, like a real camera
 
 
 def _device(arg: str, cfg: CellConfig) -> FrameSource:
