@@ -298,3 +298,17 @@ def test_max_frames(n):
     stats = VisionAgent(cfg, ScriptedSource([frame(i) for i in range(10)]), bus, pipeline=StubPipeline(cfg)).run(
         max_frames=n)
     assert stats.frames_processed == n and len(bus.frames()) == n
+
+
+def test_image_folder_with_a_corrupt_file_is_skipped_and_counted(tmp_path):
+    from agent.camera.files import ImageFolder
+
+    for name, value in (("01.png", 10), ("03.png", 30)):
+        cv2.imwrite(str(tmp_path / name), np.full((48, 64, 3), value, np.uint8))
+    (tmp_path / "02.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
+    cfg = make_cfg(max_rate_hz=1000.0, preview_hz=0.0)
+    bus = RecordingBus()
+    source = ImageFolder(tmp_path)
+    stats = VisionAgent(cfg, source, bus, pipeline=StubPipeline(cfg)).run()
+    assert [f.source for f in bus.frames()] == [str(tmp_path / "01.png"), str(tmp_path / "03.png")]
+    assert [p.name for p, _ in source.skipped] == ["02.png"] and stats.camera_failures == 0
