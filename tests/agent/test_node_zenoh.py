@@ -8,6 +8,7 @@ import subprocess
 import threading
 
 import pytest
+import tomlkit
 
 from schemas import keys
 from schemas.bus import ZenohBus, zenoh_config_json
@@ -118,7 +119,9 @@ def test_a_camera_that_does_not_open_is_retried_and_reported(router_endpoint, se
     got: list[DetectionFrame] = []
     sub_bus.subscribe(keys.detections_key(CELL), DetectionFrame, got.append)
     config = tmp_path / "cell.toml"
-    config.write_text(EXAMPLE_CONFIG.read_text().replace("preview_hz = 2.0", "preview_hz = 2.0\ncamera_retry_max_s = 0.4"))
+    doc = tomlkit.parse(EXAMPLE_CONFIG.read_text())
+    doc["vision"]["camera_retry_max_s"] = 0.4
+    config.write_text(tomlkit.dumps(doc))
     child = Child("vision", "--config", str(config), "--source", source, "--connect", router_endpoint)
     try:
         wait_for(lambda: child.stderr.count("retrying in") >= 3 or child.proc.poll() is not None, 30,
