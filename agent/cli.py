@@ -197,6 +197,19 @@ def calibrate_camera(
     run_calibrate_camera(images, board, square_m, config)
 
 
+@bench_app.command("node")
+def bench_node(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds of frames counted.")] = 5.0,
+    queries: Annotated[int, typer.Option(help="`latest` queries timed.")] = 200,
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON line.")] = False,
+) -> None:
+    """`pickcell vision --source synthetic` through a router: frames/s and latest-query latency."""
+    from agent.bench_node import run_bench_node
+
+    run_bench_node(config, duration_s=duration_s, queries=queries, json_out=json_out)
+
+
 @bench_app.command("vision")
 def bench_vision(
     frames: Annotated[int, typer.Option(help="Frames per resolution.")] = 300,
