@@ -23,7 +23,21 @@ class JobState(StrEnum):
 
 
 class DeliveryEvent(Message):
-    """The mobile robot has dropped a part in the delivery zone (`pickcell/{cell_id}/amr/delivery`)."""
+    """The mobile robot has dropped a part in the delivery zone (`pickcell/{cell_id}/amr/delivery`).
+
+    `stamp_ns` is the time the part was dropped (or the event first sent); every re-publication of
+    the same delivery keeps its `delivery_id` and `stamp_ns`. The robot agent only picks from a
+    detection frame stamped after it (less `[pick] detection_lead_s`).
+
+    Acknowledgement protocol (no delivery lost or doubled when the network or the router blinks):
+    - the sender (AMR bridge, delivery simulator: `agent.amr.DeliveryTracker`) publishes the event
+      reliably (congestion BLOCK) and re-publishes the identical event every `retry_s` until it sees
+      a `JobStatus` with this `delivery_id` on `pickcell/{cell_id}/jobs/*`;
+    - the robot agent journals the delivery durably (SQLite, keyed by `delivery_id`) before it
+      answers, and answers every copy: a new delivery with `queued`, a repeated one with the job's
+      current JobStatus (re-published; that is the acknowledgement). Job ids are deterministic
+      (`job-{delivery_id}`), so a repeat never starts a second job, even after an agent restart.
+    """
 
     delivery_id: str = Field(min_length=1)
     label: str | None = None  # expected object name; None = any configured object
@@ -31,7 +45,12 @@ class DeliveryEvent(Message):
 
 
 class JobStatus(Message):
-    """A job's state, published at every change on `pickcell/{cell_id}/jobs/{job_id}`."""
+    """A job's state, published at every change on `pickcell/{cell_id}/jobs/{job_id}`.
+
+    Published reliably (congestion BLOCK). Also re-published, unchanged in state, whenever its
+    DeliveryEvent arrives again: the acknowledgement of that delivery (see `DeliveryEvent`).
+    `step` is the last step reached inside picking/loading (e.g. "descend", "door_close").
+    """
 
     job_id: str = Field(min_length=1)
     delivery_id: str = Field(min_length=1)
@@ -39,3 +58,4 @@ class JobStatus(Message):
     reason: str | None = None
     grasp_pose_base: tuple[float, float, float, float, float, float] | None = None  # [x,y,z,rx,ry,rz]
     cycle_s: float | None = None
+    step: str | None = None

@@ -273,11 +273,38 @@ class RobotConfig(Section):
     auto_unlock_protective_stop: bool = False
     move_timeout_s: float = Field(default=30.0, gt=0)
     state_rate_hz: float = Field(default=10.0, gt=0)
+    retreat_height_m: float = Field(default=0.10, gt=0)  # straight up from the actual pose after a stop/restart
+    move_poll_hz: float = Field(default=100.0, gt=0)  # how often an async move's progress is polled
+    reconnect_initial_s: float = Field(default=0.2, gt=0)  # driver restart back-off doubles from this ...
+    reconnect_max_s: float = Field(default=5.0, gt=0)  # ... up to this
+    reconnect_timeout_s: float = Field(default=30.0, gt=0)  # a job waits this long for the arm, then is rejected
+    driver_call_timeout_s: float = Field(default=10.0, gt=0)  # a driver call that takes longer kills the driver
+    position_tolerance_m: float = Field(default=0.002, gt=0)  # a move ended this close to its target succeeded
+
+    @model_validator(mode="after")
+    def _backoff(self) -> RobotConfig:
+        if self.reconnect_initial_s > self.reconnect_max_s:
+            raise ValueError(f"reconnect_initial_s must not exceed reconnect_max_s, got "
+                             f"{self.reconnect_initial_s} > {self.reconnect_max_s}")
+        return self
 
 
 class HandEyeConfig(Section):
+    """The hand-eye result and its quality gate (`pickcell calibrate handeye` writes these).
+
+    `calibration_status`: "nominal" (set by hand, e.g. the simulated cell's design pose),
+    "passed" or "failed" (the solver's residuals against `max_rms_m`/`max_rot_rad`). The robot agent
+    refuses to pick while it is "failed".
+    """
+
     T_base_camera: Matrix4 = IDENTITY4
     T_base_workspace: Matrix4 = IDENTITY4
+    calibration_id: str | None = None
+    calibration_status: Literal["nominal", "passed", "failed"] = "nominal"
+    residual_rms_m: float | None = Field(default=None, ge=0)
+    residual_rot_rad: float | None = Field(default=None, ge=0)
+    max_rms_m: float = Field(default=0.002, gt=0)  # the gate: refuse a calibration worse than this ...
+    max_rot_rad: float = Field(default=0.005, gt=0)  # ... or than this rotation error (held-out check)
 
     @field_validator("T_base_camera", "T_base_workspace")
     @classmethod
@@ -293,6 +320,7 @@ class PickConfig(Section):
     max_detection_age_s: float = Field(default=1.0, gt=0)
     min_confidence: float = Field(default=0.5, ge=0, le=1)
     detection_timeout_s: float = Field(default=10.0, gt=0)
+    detection_lead_s: float = Field(default=0.0, ge=0)  # a frame stamped this long before the delivery still counts
     journal_path: str = "pickcell-jobs.sqlite3"
 
     @model_validator(mode="after")

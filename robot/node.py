@@ -1,0 +1,717 @@
+"""The robot agent: deliveries in, one pick-and-load job each, JobStatus out (`pickcell robot`).
+
+Threads (the Zenoh callbacks only enqueue or store; nothing blocks in them):
+- intake: journals each DeliveryEvent (idempotent by `delivery_id`), publishes `queued` for a new
+  one, and re-publishes the job's current JobStatus for a repeated one. That re-publication is the
+  delivery's acknowledgement (see `schemas.cell.DeliveryEvent`).
+- worker: runs the jobs one at a time, in arrival order (steps 1-6 of issue 4). Every state
+  change is committed to the journal before it is published and before the motion it announces.
+- supervisor: keeps the driver alive: restarts it with back-off when it died or lost the link,
+  and kicks the controller watchdog between requests.
+- state: RobotState at `robot.state_rate_hz`.
+
+Safety rules kept here: no motion unless every check passed (zone, detection freshness, settled,
+confidence, the controller's own isPoseWithinSafetyLimits and getInverseKinematicsHasSolution,
+the arm's readiness); after any stop, reset, reconnect during motion or restart, the agent never
+resumes towards its last target: it re-reads the actual pose and retreats straight up at reduced
+speed, or does not move at all.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from robot import planner
+from robot.arm import Arm, ArmConnectionLost, ArmState, ProtectiveStop
+from robot.journal import JobRecord, Journal
+from schemas import keys
+from schemas.base import now_ns
+from schemas.bus import Bus
+from schemas.cell import DeliveryEvent, JobState, JobStatus
+from schemas.config import CellConfig
+from schemas.errors import ArmError
+from schemas.robot import RobotState
+from schemas.vision import Detection, DetectionFrame
+
+log = logging.getLogger(__name__)
+
+# Steps of a job, in order. Those under `queued` move nothing; "picking"/"loading" may be mid-motion.
+PICK_STEPS = ("approach", "descend", "grip", "lift")
+LOAD_STEPS = ("mill_ready", "door_open", "to_mill", "place", "release", "retreat", "clamp", "door_close",
+              "cycle_start")
+
+
+class JobRejected(Exception):
+    """A check failed before any motion: the job is rejected with this reason."""
+
+
+class JobStopped(Exception):
+    """The agent is shutting down."""
+
+
+@dataclass
+class _Plan:
+    frame: DetectionFrame
+    detection: Detection
+    grasp: planner.GraspPlan
+
+
+def dist_m(a: Sequence[float], b: Sequence[float]) -> float:
+    return math.dist(a[:3], b[:3])
+
+
+class RobotAgent:
+    """See the module docstring. `start()` / `stop()`, or use as a context manager."""
+
+    def __init__(self, cfg: CellConfig, bus: Bus, arm: Arm, journal: Journal, *, dry_run: bool = False) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.arm = arm
+        self.journal = journal
+        self.dry_run = dry_run
+        self.cell_id = cfg.cell.id
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.first_motion_ns: dict[str, int] = {}  # delivery_id -> wall clock when its first moveL was sent
+        self._deliveries: queue.Queue[DeliveryEvent] = queue.Queue()
+        self._jobs: queue.Queue[str] = queue.Queue()
+        self._frame: DetectionFrame | None = None
+        self._frame_cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._handles: list = []
+        self._interrupted: list[JobRecord] = []
+        self.current_job_id: str | None = None
+        self._step: str | None = None
+        self._needs_retreat = False
+        self._mill_checked_gen = -1
+        self._mill_reason: str | None = None
+        self.idle = threading.Event()  # set while the worker waits for a job (tests, bench)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> RobotAgent:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        # Resolve the journal before any new delivery can be enqueued, so arrival order is kept.
+        for rec in self.journal.unfinished():
+            if rec.state == JobState.QUEUED:
+                log.info("journal: re-queueing %s (delivery %s)", rec.job_id, rec.delivery_id)
+                self._jobs.put(rec.delivery_id)
+            else:
+                log.warning("journal: %s was %s at step %s when the agent stopped", rec.job_id, rec.state.value,
+                            rec.step)
+                self._interrupted.append(rec)
+        self._handles.append(self.bus.liveliness_token(keys.alive_key(self.cell_id, "robot", "arm")))
+        self._handles.append(self.bus.subscribe(keys.detections_key(self.cell_id), DetectionFrame, self._on_frame))
+        self._handles.append(self.bus.subscribe(keys.delivery_key(self.cell_id), DeliveryEvent, self._on_delivery))
+        for name, fn in (("supervisor", self._supervise), ("intake", self._intake), ("worker", self._work),
+                         ("state", self._publish_state_loop)):
+            t = threading.Thread(target=fn, name=f"robot-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("robot agent for cell %s started (dry_run=%s)", self.cell_id, self.dry_run)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=10.0)
+        for h in self._handles:
+            h.undeclare()
+        self._handles.clear()
+        self.arm.close()
+
+    @property
+    def rejected_payloads(self) -> int:
+        return sum(self.bus.rejected.values())
+
+    # ------------------------------------------------------------------ callbacks (enqueue only)
+
+    def _on_frame(self, frame: DetectionFrame) -> None:
+        with self._frame_cond:  # latest wins
+            if self._frame is None or frame.stamp_ns >= self._frame.stamp_ns:
+                self._frame = frame
+            self._frame_cond.notify_all()
+
+    def _on_delivery(self, event: DeliveryEvent) -> None:
+        self._deliveries.put(event)
+
+    # ------------------------------------------------------------------ intake (acknowledgement)
+
+    def _intake(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ev = self._deliveries.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if ev.cell_id != self.cell_id:
+                log.warning("delivery %s for cell %s ignored (this is cell %s)", ev.delivery_id, ev.cell_id,
+                            self.cell_id)
+                continue
+            rec, created = self.journal.create(ev.delivery_id, ev.label, ev.stamp_ns)
+            if created:
+                self.counters["deliveries"] += 1
+                log.info("delivery %s -> %s queued", ev.delivery_id, rec.job_id)
+                self._publish(rec)
+                self._jobs.put(ev.delivery_id)
+            else:
+                self.counters["duplicate_deliveries"] += 1
+                log.info("delivery %s repeated: re-publishing %s %s (acknowledgement)", ev.delivery_id,
+                         rec.job_id, rec.state.value)
+                self._publish(rec)
+
+    def _publish(self, rec: JobRecord) -> None:
+        self.bus.publish(keys.job_key(self.cell_id, rec.job_id), JobStatus(
+            cell_id=self.cell_id, stamp_ns=now_ns(), job_id=rec.job_id, delivery_id=rec.delivery_id,
+            state=rec.state, reason=rec.reason, step=rec.step,
+            grasp_pose_base=tuple(rec.grasp_pose) if rec.grasp_pose else None, cycle_s=rec.cycle_s,
+        ), reliable=True)
+
+    def _set(self, rec: JobRecord, state: JobState | None = None, **kw: object) -> JobRecord:
+        new = self.journal.update(rec.delivery_id, state=state, **kw)  # type: ignore[arg-type]
+        if state is not None and state != rec.state:
+            log.info("%s: %s -> %s%s", rec.job_id, rec.state.value, state.value,
+                     f" ({new.reason})" if new.reason and state in (JobState.FAILED, JobState.REJECTED) else "")
+            self._publish(new)
+        return new
+
+    # ------------------------------------------------------------------ supervisor
+
+    def _supervise(self) -> None:
+        rc = self.cfg.robot
+        kick_period_s = 1.0 / (3.0 * rc.watchdog_min_hz)
+        backoff_s = rc.reconnect_initial_s
+        while not self._stop.is_set():
+            if not self.arm.connected:
+                if self.arm.ensure_connected():
+                    log.info("arm connected (generation %d)", self.arm.generation)
+                    backoff_s = rc.reconnect_initial_s
+                else:
+                    log.warning("arm not reachable; retrying in %.1f s", backoff_s)
+                    self._stop.wait(backoff_s)
+                    backoff_s = min(2.0 * backoff_s, rc.reconnect_max_s)
+                    continue
+            try:
+                self.arm.kick()
+            except ArmError as e:
+                log.warning("watchdog kick failed: %s", e)
+            self._stop.wait(kick_period_s)
+
+    # ------------------------------------------------------------------ state
+
+    def _publish_state_loop(self) -> None:
+        period_s = 1.0 / self.cfg.robot.state_rate_hz
+        key = keys.robot_state_key(self.cell_id)
+        while not self._stop.wait(period_s):
+            try:
+                st = self.arm.state()
+            except ArmError:
+                st = ArmState(connected=False)
+            self.bus.publish(key, RobotState(
+                cell_id=self.cell_id, stamp_ns=now_ns(), connected=st.connected,
+                tcp_pose_rotvec=tuple(st.tcp_pose) if st.tcp_pose else None,  # type: ignore[arg-type]
+                joints_rad=tuple(st.q_rad) if st.q_rad else None,  # type: ignore[arg-type]
+                robot_mode=st.robot_mode, safety_mode=st.safety_mode, runtime_state=st.runtime_state,
+                digital_in_bits=st.digital_in_bits, digital_out_bits=st.digital_out_bits,
+                current_job_id=self.current_job_id))
+
+    # ------------------------------------------------------------------ worker
+
+    def _work(self) -> None:
+        try:
+            self._resolve_interrupted()
+        except JobStopped:
+            return
+        while not self._stop.is_set():
+            try:
+                delivery_id = self._jobs.get_nowait()
+            except queue.Empty:
+                self.idle.set()
+                try:
+                    delivery_id = self._jobs.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+            self.idle.clear()
+            rec = self.journal.get(delivery_id)
+            if rec is None or rec.state.terminal:
+                continue
+            try:
+                self._run_job(rec)
+            except JobStopped:
+                return
+            finally:
+                self.current_job_id = None
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """True once the worker has no job running or queued (for tests and the bench)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.idle.is_set() and self._jobs.empty() and self._deliveries.empty():
+                return True
+            time.sleep(0.01)
+        return False
+
+    # -- recovery after a restart
+
+    def _resolve_interrupted(self) -> None:
+        for rec in self._interrupted:
+            self.current_job_id = rec.job_id
+            if self._loaded_unambiguously(rec):
+                self._set(rec, JobState.LOADED, reason="recovered after restart: the mill reports the cycle")
+                continue
+            self._needs_retreat = True
+            ok = self._wait_arm(self.cfg.robot.reconnect_timeout_s) and self._safe_retreat()
+            what = "arm retreated" if ok else "arm not moved"
+            self._set(rec, JobState.FAILED,
+                      reason=f"interrupted: needs attention (agent restarted during {rec.state.value}/{rec.step}; "
+                             f"{what})")
+        self._interrupted.clear()
+        self.current_job_id = None
+
+    def _loaded_unambiguously(self, rec: JobRecord) -> bool:
+        if rec.state != JobState.LOADING or rec.step != "cycle_start":
+            return False
+        if not self._wait_arm(self.cfg.robot.reconnect_timeout_s):
+            return False
+        try:
+            st = self.arm.state()
+        except ArmError:
+            return False
+        m = self.cfg.mill
+        return st.din(m.busy_input_bit) or st.din(m.cycle_complete_input_bit)
+
+    # -- one job
+
+    def _run_job(self, rec: JobRecord) -> None:
+        self.current_job_id = rec.job_id
+        self._step = None
+        try:
+            plan = self._prepare(rec)
+        except JobRejected as e:
+            self._set(rec, JobState.REJECTED, reason=str(e))
+            return
+        if self.dry_run:
+            log.info("%s dry run: would approach %s, grasp %s", rec.job_id, _fmt(plan.grasp.approach_pose),
+                     _fmt(plan.grasp.grasp_pose))
+            self._set(rec, JobState.REJECTED, reason="dry run: every check passed, nothing moved",
+                      grasp_pose=plan.grasp.grasp_pose)
+            return
+        try:
+            rec = self._set(rec, JobState.PICKING, step="approach", grasp_pose=plan.grasp.grasp_pose, started=True)
+            rec = self._pick(rec, plan.grasp)
+            rec = self._set(rec, JobState.LOADING, step="mill_ready")
+            rec = self._load(rec)
+            self._set(rec, JobState.LOADED, step="done")
+        except ProtectiveStop as e:
+            self._set(rec, JobState.FAILED, reason=f"protective stop during {self._step}: {e}")
+            self._after_protective_stop()
+        except ArmConnectionLost as e:
+            self._needs_retreat = True
+            self._set(rec, JobState.FAILED, reason=f"controller connection lost during {self._step}: {e}")
+        except JobStopped:
+            self._needs_retreat = True
+            self._halt()
+            self._set(rec, JobState.FAILED, reason=f"interrupted: needs attention (agent stopped during {self._step})")
+            raise
+        except ArmError as e:
+            self._needs_retreat = True
+            self._halt()
+            self._set(rec, JobState.FAILED, reason=f"{e} (during {self._step})")
+
+    def _halt(self) -> None:
+        try:
+            self.arm.stop_linear(self.cfg.robot.accel_mps2)
+        except ArmError as e:
+            log.warning("stopL failed: %s", e)
+
+    # -- checks (no motion before they all pass)
+
+    def _prepare(self, rec: JobRecord) -> _Plan:
+        he = self.cfg.handeye
+        if not self._wait_arm(self.cfg.robot.reconnect_timeout_s):
+            raise JobRejected(f"arm not ready: controller unreachable for {self.cfg.robot.reconnect_timeout_s:.0f} s")
+        if self._needs_retreat and not self._safe_retreat():
+            raise JobRejected("arm needs attention: no safe retreat from its actual pose")
+        self._check_mill_poses()
+        frame, det = self._wait_detection(rec)
+        if frame.frame_id == "camera" and he.calibration_status == "failed":
+            raise JobRejected(f"hand-eye calibration {he.calibration_id or '?'} failed its gate: not picking")
+        st = self._ready_state()
+        try:
+            grasp = planner.plan_grasp(det, frame, self.cfg, st.tcp_pose or (0, 0, 0, math.pi, 0, 0))
+        except ValueError as e:
+            raise JobRejected(str(e)) from None
+        reason = planner.check_plan(grasp, now_ns(), self.cfg.pick)
+        if reason:
+            raise JobRejected(reason)
+        for name, pose, (safe, ik) in zip(("approach", "grasp"), (grasp.approach_pose, grasp.grasp_pose),
+                                          self.arm.check_targets([grasp.approach_pose, grasp.grasp_pose]),
+                                          strict=True):
+            if not safe:
+                raise JobRejected(f"{name} pose {_fmt(pose)} is not within the controller's safety limits")
+            if not ik:
+                raise JobRejected(f"{name} pose {_fmt(pose)} has no inverse-kinematics solution")
+        if self._mill_reason:
+            raise JobRejected(self._mill_reason)
+        self._ready_state()  # once more, right before the first motion
+        return _Plan(frame, det, grasp)
+
+    def _ready_state(self) -> ArmState:
+        try:
+            st = self.arm.state()
+        except ArmError as e:
+            raise JobRejected(f"arm not ready: {e}") from None
+        if not st.connected:
+            raise JobRejected("arm not ready: controller not connected")
+        if st.protective_stopped:
+            raise JobRejected("arm not ready: protective stop")
+        if st.emergency_stopped:
+            raise JobRejected("arm not ready: emergency stop")
+        if not st.program_running:
+            raise JobRejected("arm not ready: control program not running")
+        if st.tcp_pose is None:
+            raise JobRejected("arm not ready: no TCP pose")
+        try:
+            remote = self.arm.in_remote_control()
+        except ArmError as e:
+            raise JobRejected(f"arm not ready: {e}") from None
+        if not remote:
+            raise JobRejected("arm not ready: not in remote control")
+        return st
+
+    def _mill_poses(self) -> list[list[float]]:
+        m = self.cfg.mill
+        vise = list(m.vise_pose)
+        return [list(p) for p in m.waypoints_pose] + [planner.offset_pose_z(vise, self.cfg.pick.approach_height_m),
+                                                       vise]
+
+    def _check_mill_poses(self) -> None:
+        """The configured mill poses are static: check them once per controller connection."""
+        if self._mill_checked_gen == self.arm.generation:
+            return
+        self._mill_reason = None
+        poses = self._mill_poses()
+        try:
+            results = self.arm.check_targets(poses)
+        except ArmError as e:
+            raise JobRejected(f"arm not ready: {e}") from None
+        for pose, (safe, ik) in zip(poses, results, strict=True):
+            if not safe:
+                self._mill_reason = f"mill pose {_fmt(pose)} is not within the controller's safety limits"
+            elif not ik:
+                self._mill_reason = f"mill pose {_fmt(pose)} has no inverse-kinematics solution"
+            if self._mill_reason:
+                log.error("%s", self._mill_reason)
+                break
+        self._mill_checked_gen = self.arm.generation
+
+    def _wait_detection(self, rec: JobRecord) -> tuple[DetectionFrame, Detection]:
+        """A settled, fresh, confident detection newer than the delivery, within detection_timeout_s."""
+        pick = self.cfg.pick
+        min_stamp_ns = rec.delivery_ns - int(pick.detection_lead_s * 1e9)
+        deadline = time.monotonic() + pick.detection_timeout_s
+        next_query = time.monotonic()
+        last_reason = "no detection"
+        while True:
+            if self._stop.is_set():
+                raise JobStopped()
+            with self._frame_cond:
+                frame = self._frame
+            candidates = [frame] if frame is not None else []
+            if time.monotonic() >= next_query and not self._usable(frame, rec, min_stamp_ns)[0]:
+                next_query = time.monotonic() + 1.0
+                try:
+                    candidates += self.bus.query(keys.latest_key(self.cell_id), DetectionFrame, timeout_s=0.5)
+                except Exception as e:  # the bus may be reconnecting; the subscription still works
+                    log.debug("query %s: %s", keys.latest_key(self.cell_id), e)
+            for f in sorted(candidates, key=lambda f: -f.stamp_ns):
+                det, reason = self._usable(f, rec, min_stamp_ns)
+                if det is not None:
+                    return f, det
+                last_reason = reason
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise JobRejected(f"{last_reason} within detection_timeout_s {pick.detection_timeout_s:.1f}")
+            with self._frame_cond:
+                if self._frame is frame:
+                    self._frame_cond.wait(min(left, 0.2))
+
+    def _usable(self, frame: DetectionFrame | None, rec: JobRecord, min_stamp_ns: int) -> tuple[Detection | None, str]:
+        what = rec.label or "any object"
+        if frame is None:
+            return None, f"no detection of {what}"
+        if frame.stamp_ns < min_stamp_ns:
+            return None, f"no detection of {what} newer than the delivery"
+        det = planner.select_detection(frame, rec.label)
+        if det is None:
+            return None, f"no detection of {what}"
+        pick = self.cfg.pick
+        if det.confidence < pick.min_confidence:
+            return None, f"low confidence: {det.confidence:.2f} < min_confidence {pick.min_confidence:.2f}"
+        if not det.settled:
+            return None, "unsettled detection: the part is still moving or the filter has not converged"
+        age_s = (now_ns() - frame.stamp_ns) / 1e9
+        if age_s > pick.max_detection_age_s:
+            return None, f"stale detection: {age_s:.2f} s old > max_detection_age_s {pick.max_detection_age_s:.2f}"
+        return det, ""
+
+    # -- motion primitives
+
+    def _check_stop(self) -> None:
+        if self._stop.is_set():
+            raise JobStopped()
+
+    def _poll_state(self) -> ArmState:
+        st = self.arm.state()
+        if not st.connected:
+            raise ArmConnectionLost("controller not connected")
+        if st.protective_stopped:
+            raise ProtectiveStop(f"safety status bits 0x{st.safety_status_bits:x}, safety mode {st.safety_mode}")
+        if st.emergency_stopped:
+            raise ProtectiveStop(f"emergency stop (safety status bits 0x{st.safety_status_bits:x})")
+        if not st.program_running:
+            raise ArmError("the control program stopped")
+        return st
+
+    def _move(self, pose: Sequence[float], *, speed_factor: float = 1.0) -> None:
+        rc = self.cfg.robot
+        pose = [float(v) for v in pose]
+        self._check_stop()
+        if self.current_job_id is not None:
+            d = self.current_job_id.removeprefix("job-")
+            self.first_motion_ns.setdefault(d, now_ns())
+        self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor)
+        self.counters["moves"] += 1
+        t0 = time.monotonic()
+        period_s = 1.0 / rc.move_poll_hz
+        idle_since: float | None = None
+        while True:
+            st = self._poll_state()
+            now = time.monotonic()
+            d = dist_m(st.tcp_pose or pose, pose)
+            if st.async_running:
+                idle_since = None
+            elif d <= rc.position_tolerance_m:
+                return
+            elif idle_since is None:
+                idle_since = now
+            elif now - idle_since > 0.5:
+                raise ArmError(f"move ended {d * 1000:.1f} mm short of its target {_fmt(pose)}")
+            if now - t0 > rc.move_timeout_s:
+                self._halt()
+                raise ArmError(f"move timed out after {rc.move_timeout_s:.1f} s ({d * 1000:.1f} mm to go)")
+            if self._stop.wait(period_s):
+                raise JobStopped()
+
+    def _wait_input(self, bit: int, value: bool, timeout_s: float, what: str) -> None:
+        period_s = 1.0 / self.cfg.robot.move_poll_hz
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st = self._poll_state()
+            if st.din(bit) == value:
+                return
+            if time.monotonic() > deadline:
+                raise ArmError(f"timeout after {timeout_s:.1f} s waiting for {what} (input {bit} = {int(value)})")
+            if self._stop.wait(period_s):
+                raise JobStopped()
+
+    def _step_to(self, rec: JobRecord, step: str) -> JobRecord:
+        self._step = step
+        if rec.step == step:
+            return rec
+        return self._set(rec, step=step)
+
+    # -- pick
+
+    def _pick(self, rec: JobRecord, g: planner.GraspPlan) -> JobRecord:
+        gr = self.cfg.gripper
+        self._step = "approach"
+        st = self._poll_state()
+        if st.dout(gr.close_output_bit):
+            self.arm.set_output(gr.close_output_bit, False)  # open before descending
+        self._move(g.approach_pose)
+        rec = self._step_to(rec, "descend")
+        self._move(g.grasp_pose)
+        rec = self._step_to(rec, "grip")
+        self.arm.set_output(gr.close_output_bit, True)
+        try:
+            self._wait_input(gr.held_input_bit, True, gr.close_timeout_s, "the gripper to confirm the part")
+        except ProtectiveStop:
+            raise
+        except ArmError:
+            # Nothing held: open again and leave straight up, then fail the job.
+            self.arm.set_output(gr.close_output_bit, False)
+            self._step = "lift"
+            self._move(g.approach_pose)
+            raise ArmError(f"gripper did not confirm the part (held input {gr.held_input_bit}) "
+                           f"within close_timeout_s {gr.close_timeout_s:.1f}") from None
+        rec = self._step_to(rec, "lift")
+        self._move(g.approach_pose)
+        return rec
+
+    # -- load the mill
+
+    def _load(self, rec: JobRecord) -> JobRecord:
+        m, gr, pick = self.cfg.mill, self.cfg.gripper, self.cfg.pick
+        self._step = "mill_ready"
+        self._wait_input(m.busy_input_bit, False, m.cycle_timeout_s, "the mill to finish its cycle")
+        if self._poll_state().dout(m.vise_clamp_output_bit):
+            self.arm.set_output(m.vise_clamp_output_bit, False)
+            self._wait_input(m.vise_clamped_input_bit, False, m.step_timeout_s, "the vise to open")
+        rec = self._step_to(rec, "door_open")
+        self.arm.set_output(m.door_open_output_bit, True)
+        self._wait_input(m.door_open_input_bit, True, m.door_timeout_s, "the mill door to open")
+        rec = self._step_to(rec, "to_mill")
+        vise = list(m.vise_pose)
+        above_vise = planner.offset_pose_z(vise, pick.approach_height_m)
+        for wp in m.waypoints_pose:
+            self._move(wp)
+        self._move(above_vise)
+        rec = self._step_to(rec, "place")
+        self._move(vise)
+        rec = self._step_to(rec, "release")
+        self.arm.set_output(gr.close_output_bit, False)
+        self._wait_input(gr.held_input_bit, False, gr.close_timeout_s, "the gripper to release the part")
+        rec = self._step_to(rec, "retreat")
+        self._move(above_vise)
+        for wp in reversed(m.waypoints_pose):
+            self._move(wp)
+        rec = self._step_to(rec, "clamp")
+        self.arm.set_output(m.vise_clamp_output_bit, True)
+        self._wait_input(m.vise_clamped_input_bit, True, m.step_timeout_s, "the vise to clamp")
+        rec = self._step_to(rec, "door_close")
+        self.arm.set_output(m.door_open_output_bit, False)
+        self._wait_input(m.door_closed_input_bit, True, m.door_timeout_s, "the mill door to close")
+        rec = self._step_to(rec, "cycle_start")
+        self.arm.set_output(m.cycle_start_output_bit, True)
+        deadline = time.monotonic() + m.step_timeout_s
+        while True:
+            st = self._poll_state()
+            if st.din(m.busy_input_bit) or st.din(m.cycle_complete_input_bit):
+                break
+            if time.monotonic() > deadline:
+                self.arm.set_output(m.cycle_start_output_bit, False)
+                raise ArmError(f"timeout after {m.step_timeout_s:.1f} s waiting for the mill to start its cycle "
+                               f"(busy input {m.busy_input_bit} / complete input {m.cycle_complete_input_bit})")
+            if self._stop.wait(1.0 / self.cfg.robot.move_poll_hz):
+                raise JobStopped()
+        self.arm.set_output(m.cycle_start_output_bit, False)
+        return rec
+
+    # -- stops, resets, reconnects
+
+    def _wait_arm(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.arm.connected:
+            if self._stop.is_set():
+                raise JobStopped()
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
+    def _after_protective_stop(self) -> None:
+        """Wait for the reset (or unlock it when configured), restore control, then retreat slowly."""
+        self._needs_retreat = True
+        rc = self.cfg.robot
+        log.warning("protective stop: waiting for the reset%s", " (auto unlock)" if rc.auto_unlock_protective_stop else "")
+        unlocked_at = 0.0
+        while not self._stop.is_set():
+            try:
+                st = self.arm.state()
+                if st.connected and not st.protective_stopped and not st.emergency_stopped:
+                    break
+                if st.connected and rc.auto_unlock_protective_stop and time.monotonic() - unlocked_at > 1.0:
+                    unlocked_at = time.monotonic()
+                    self.arm.unlock_protective_stop()
+            except ArmError as e:
+                log.debug("waiting for the reset: %s", e)
+            self._stop.wait(0.1)
+        if self._stop.is_set():
+            raise JobStopped()
+        log.info("protective stop cleared")
+        self._restore_control()
+
+    def _restore_control(self) -> None:
+        try:
+            st = self.arm.state()
+            if st.connected and not st.program_running:
+                log.info("control program not running after the reset: re-uploading it")
+                self.arm.restart_control()
+        except ArmError as e:
+            log.warning("restoring control failed (%s): restarting the driver", e)
+            self.arm.close()
+
+    def _safe_retreat(self) -> bool:
+        """Stop, re-read the actual pose, move straight up at reduced speed. False: not moved."""
+        rc = self.cfg.robot
+        try:
+            self._halt()
+            st = self.arm.state()
+            if not st.program_running and not st.protective_stopped:
+                self._restore_control()
+                st = self.arm.state()
+            if st.tcp_pose is None or st.protective_stopped or st.emergency_stopped or not st.program_running:
+                log.error("no safe retreat: the arm is not ready (%s)", st)
+                return False
+            target = planner.offset_pose_z(st.tcp_pose, rc.retreat_height_m)
+            (safe, ik), = self.arm.check_targets([target])
+            if not (safe and ik):
+                log.warning("no safe retreat above %s (safe=%s, ik=%s): staying where the arm is",
+                            _fmt(st.tcp_pose), safe, ik)
+                self._needs_retreat = False
+                return True
+            log.info("safe retreat from %s straight up %.3f m at %.0f %% speed", _fmt(st.tcp_pose),
+                     rc.retreat_height_m, 100 * rc.reduced_speed_factor)
+            self._move(target, speed_factor=rc.reduced_speed_factor)
+        except ArmError as e:
+            log.error("safe retreat failed: %s", e)
+            return False
+        self._needs_retreat = False
+        return True
+
+
+def _fmt(pose: Sequence[float] | None) -> str:
+    if pose is None:
+        return "None"
+    return "[" + ", ".join(f"{v:.4f}" for v in pose) + "]"
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def run_robot(config_path: object, connect: list[str], *, dry_run: bool = False,
+              journal_path: str | None = None) -> None:
+    """`pickcell robot`: run the agent until SIGINT/SIGTERM."""
+    import signal
+
+    from robot.driver import UrDriverArm
+    from schemas.bus import ZenohBus
+    from schemas.config import load_config
+
+    cfg = load_config(config_path)  # type: ignore[arg-type]
+    log.info("config: %s", cfg.model_dump_json(include={"robot", "handeye", "pick", "gripper", "mill"}))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with Journal(journal_path or cfg.pick.journal_path) as journal, \
+            ZenohBus.from_config(cfg.zenoh, connect) as bus:
+        arm = UrDriverArm(cfg)
+        agent = RobotAgent(cfg, bus, arm, journal, dry_run=dry_run)
+        agent.start()
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            agent.stop()
