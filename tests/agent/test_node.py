@@ -312,3 +312,19 @@ def test_image_folder_with_a_corrupt_file_is_skipped_and_counted(tmp_path):
     stats = VisionAgent(cfg, source, bus, pipeline=StubPipeline(cfg)).run()
     assert [f.source for f in bus.frames()] == [str(tmp_path / "01.png"), str(tmp_path / "03.png")]
     assert [p.name for p, _ in source.skipped] == ["02.png"] and stats.camera_failures == 0
+
+
+def test_real_pipeline_on_the_synthetic_camera_settles():
+    from agent.camera.synthetic import SyntheticCamera
+
+    cfg = make_cfg(max_rate_hz=1000.0, preview_hz=0.0)
+    bus = RecordingBus()
+    agent = VisionAgent(cfg, SyntheticCamera(cfg, max_frames=cfg.filter.window + 5), bus)
+    stats = agent.run()
+    frames = bus.frames()
+    assert len(frames) == stats.frames_processed == cfg.filter.window + 5
+    assert all(len(f.detections) == 1 and f.detections[0].label == "red-puck" for f in frames)
+    latest = agent.latest()
+    assert latest is not None and latest.detections[0].settled and stats.settled_frames >= 1
+    # the example scene's puck: table (0.40, -0.03), top face 0.02 m up, camera 0.69 m above (0.35, 0)
+    np.testing.assert_allclose(latest.detections[0].position_m, (0.05, 0.03, 0.67), atol=0.003)

@@ -100,7 +100,7 @@ def test_vision_agent_publishes_and_answers_latest(router_endpoint, sessions, tm
 
         replies = wait_for(settled_reply, 30, interval_s=0.1, what="a settled `latest` reply")
         assert len(replies) == 1 and replies[0].cell_id == CELL and replies[0].seq <= max(f.seq for f in got)
-        assert alive_tokens(query_bus, keys.alive_key(CELL, "vision", "*")) == [alive_key]
+        assert alive_tokens(query_bus, alive_key.rsplit("/", 1)[0] + "/*") == [alive_key]
         wait_for(lambda: previews, 10, what="a JPEG preview")
         assert previews[0][:2] == b"\xff\xd8"  # JPEG SOI
         assert list(tmp_path.glob("cam-1-*.jpg"))
