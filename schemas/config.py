@@ -378,6 +378,13 @@ class MockConfig(Section):
 class SimConfig(Section):
     """`pickcell sim`: where the simulated mobile robot drops parts (base frame) and how long a job may take."""
 
+    initial_q_rad: Pose6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)  # joints at start / reset
+    table_z_m: float = 0.0  # the table surface in the base frame; released parts land on it
+    vise_region_m: Vec3 = (0.03, 0.03, 0.05)  # half-extents around [mill] vise_pose: released there = in the vise
+    pstop_stops_program: bool = True  # a protective stop also ends the running program (reupload after unlock)
+    pstop_unlock_delay_s: float = Field(default=0.0, ge=0)  # real controllers refuse an unlock for 5 s
+    tick_hz: float = Field(default=500.0, gt=0, le=1000.0)  # control cycle and the fastest RTDE stream
+    max_events: int = Field(default=100_000, ge=100)  # the event log keeps the newest N
     delivery_zone_min_m: tuple[float, float] = (0.28, -0.12)
     delivery_zone_max_m: tuple[float, float] = (0.48, 0.12)
     label: str | None = None  # object delivered; default: the first configured object

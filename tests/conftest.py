@@ -70,3 +70,41 @@ def router_endpoint() -> Iterator[str]:
         yield endpoint
     finally:
         stop_process(proc)
+
+
+# ----------------------------------------------------------------------------- mock UR controller
+
+
+MOCK_UR_HOST = os.environ.get("PICKCELL_MOCK_UR_HOST", "127.0.0.1")
+
+
+@pytest.fixture
+def mock_ur_factory():
+    """Start `pickcell mock-ur` children: `mock_ur_factory("127.0.0.2", faults=..., config_path=...)`.
+
+    Each address serves the fixed UR ports (29999, 30001-30004) and the control port, so tests
+    that may run at the same time must use distinct 127.0.0.x. Every mock is stopped at teardown
+    (disconnect RTDEControlInterface clients before that: the fixture order does it for you when
+    the client fixture depends on the mock fixture).
+    """
+    from robot.mock_ur.launcher import MockUR
+
+    started: list[MockUR] = []
+
+    def make(host: str = MOCK_UR_HOST, **kwargs) -> MockUR:
+        mock = MockUR(host, **kwargs).start()
+        started.append(mock)
+        return mock
+
+    try:
+        yield make
+    finally:
+        for mock in reversed(started):
+            mock.stop()
+
+
+@pytest.fixture
+def mock_ur(mock_ur_factory):
+    """A fresh mock UR controller on 127.0.0.1 (override with PICKCELL_MOCK_UR_HOST); yields a
+    `robot.mock_ur.launcher.MockUR` (`.host`, `.control` = MockControl)."""
+    return mock_ur_factory()
