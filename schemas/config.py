@@ -166,6 +166,9 @@ class DetectorConfig(Section):
     min_area_px: float = Field(default=80.0, ge=0)
     max_aspect_error: float = Field(default=0.25, ge=0)  # |measured w/h − configured w/h| / configured
     min_confidence: float = Field(default=0.3, ge=0, le=1)
+    coarse_step: int = Field(default=2, ge=1, le=4)  # blobs are found at 1/step resolution, then refined at full
+    edge_profile_px: float = Field(default=3.0, ge=1.5, le=8.0)  # sub-pixel edge search, px each side of the contour
+    max_fit_rms_px: float = Field(default=1.0, gt=0)  # the seen face's shape fit (circle/rectangle) must be this good
 
 
 class FilterConfig(Section):
@@ -223,6 +226,8 @@ class SyntheticConfig(Section):
     table_bgr: tuple[int, int, int] = (170, 170, 170)
     noise_std: float = Field(default=2.0, ge=0)
     light_gradient: float = Field(default=0.15, ge=0, le=1)
+    blur_px: float = Field(default=0.5, ge=0)  # optical blur (Gaussian sigma, px) before the noise
+    wall_shade: float = Field(default=0.55, ge=0, le=1)  # side walls: this fraction of the face colour
     rate_hz: float = Field(default=30.0, gt=0)
     seed: int = 0
     scene: tuple[SyntheticObject, ...] = ()
