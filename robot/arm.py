@@ -96,6 +96,13 @@ class Arm(Protocol):
         """Start an asynchronous moveL; raise `ArmError` if the controller refused it."""
         ...
 
+    def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
+        """Start an asynchronous moveJ_IK (joint-space transfer to a TCP pose); raise `ArmError` if refused.
+
+        For the large transfers (e.g. to the approach pose): a straight line from an arbitrary
+        pose can pass the base's singular column; the short moves stay linear (moveL)."""
+        ...
+
     def stop_linear(self, decel_mps2: float) -> None: ...
 
     def set_output(self, bit: int, value: bool) -> None: ...
@@ -274,6 +281,23 @@ class SimArm:
             self._target = [float(v) for v in pose]
             self._polls_left = self.move_polls
 
+    def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
+        with self._lock:
+            self._need()
+            if self.protective_stopped or not self.program_running:
+                raise ArmError("moveJ_IK refused: protective stop or program not running")
+            self._moves += 1
+            self._log("move_joint_to_pose", list(pose), speed_radps, accel_radps2)
+            if self.pstop_on_move == self._moves:
+                self.protective_stopped = True
+                self.program_running = False
+                return
+            if self.drop_on_move == self._moves:
+                self._connected = False
+                return
+            self._target = [float(v) for v in pose]
+            self._polls_left = self.move_polls
+
     def stop_linear(self, decel_mps2: float) -> None:
         with self._lock:
             self._need()
@@ -319,4 +343,4 @@ class SimArm:
 
     # -- test helpers
     def moves(self) -> list[list[float]]:
-        return [c.args[0] for c in self.commands if c.op == "move_linear"]
+        return [c.args[0] for c in self.commands if c.op in ("move_linear", "move_joint_to_pose")]

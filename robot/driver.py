@@ -174,6 +174,11 @@ class _Driver:
             raise RuntimeError("moveL refused by the controller (protective stop, script not running, or busy)")
         return True
 
+    def op_move_j_ik(self, pose: list[float], speed_radps: float, accel_radps2: float) -> bool:
+        if not self.ctrl.moveJ_IK(pose, speed_radps, accel_radps2, True):
+            raise RuntimeError("moveJ_IK refused by the controller (protective stop, script not running, or busy)")
+        return True
+
     def op_stop_l(self, decel_mps2: float) -> None:
         self.ctrl.stopL(decel_mps2, False)
 
@@ -374,6 +379,10 @@ class UrDriverArm:
 
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
         self._call("move_l", {"pose": [float(v) for v in pose], "speed_mps": speed_mps, "accel_mps2": accel_mps2})
+
+    def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
+        self._call("move_j_ik", {"pose": [float(v) for v in pose], "speed_radps": speed_radps,
+                                 "accel_radps2": accel_radps2})
 
     def stop_linear(self, decel_mps2: float) -> None:
         self._call("stop_l", {"decel_mps2": decel_mps2})

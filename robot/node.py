@@ -484,14 +484,18 @@ class RobotAgent:
             raise ArmError("the control program stopped")
         return st
 
-    def _move(self, pose: Sequence[float], *, speed_factor: float = 1.0) -> None:
+    def _move(self, pose: Sequence[float], *, speed_factor: float = 1.0, joint: bool = False) -> None:
+        """One motion to `pose`, polled to the end. `joint`: a joint-space transfer (moveJ_IK)."""
         rc = self.cfg.robot
         pose = [float(v) for v in pose]
         self._check_stop()
         if self.current_job_id is not None:
             d = self.current_job_id.removeprefix("job-")
             self.first_motion_ns.setdefault(d, now_ns())
-        self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor)
+        if joint:
+            self.arm.move_joint_to_pose(pose, rc.joint_speed_radps * speed_factor, rc.joint_accel_radps2 * speed_factor)
+        else:
+            self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor)
         self.counters["moves"] += 1
         t0 = time.monotonic()
         period_s = 1.0 / rc.move_poll_hz
@@ -540,7 +544,7 @@ class RobotAgent:
         st = self._poll_state()
         if st.dout(gr.close_output_bit):
             self.arm.set_output(gr.close_output_bit, False)  # open before descending
-        self._move(g.approach_pose)
+        self._move(g.approach_pose, joint=True)  # the transfer; descent and lift are straight lines
         rec = self._step_to(rec, "descend")
         self._move(g.grasp_pose)
         rec = self._step_to(rec, "grip")

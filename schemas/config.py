@@ -310,6 +310,9 @@ class HandEyeConfig(Section):
     residual_rot_rad: float | None = Field(default=None, ge=0)
     max_rms_m: float = Field(default=0.002, gt=0)  # the gate: refuse a calibration worse than this ...
     max_rot_rad: float = Field(default=0.005, gt=0)  # ... or than this rotation error (held-out check)
+    target_offset_m: Vec3 = (0.0, 0.0, 0.0)  # the calibration target's seen centre in the TCP frame
+    grid_min_m: Vec3 = (0.17, -0.15, 0.03)  # calibration poses: a box in the base frame the camera sees
+    grid_max_m: Vec3 = (0.53, 0.15, 0.13)
 
     @field_validator("T_base_camera", "T_base_workspace")
     @classmethod

@@ -193,7 +193,7 @@ def test_protective_stop_fails_job_then_waits_for_reset(tmp_path):
         rig.arm.unlock_protective_stop()  # the operator resets
         # After the reset: re-upload, then a straight-up retreat at reduced speed from the actual pose.
         wait_for(lambda: len(rig.arm.moves()) > n_moves, 3, what="retreat")
-        retreat = [c for c in rig.arm.commands if c.op == "move_linear"][n_moves]
+        retreat = [c for c in rig.arm.commands if c.op in ("move_linear", "move_joint_to_pose")][n_moves]
         assert retreat.args[1] == pytest.approx(rig.cfg.robot.speed_mps * rig.cfg.robot.reduced_speed_factor)
         assert any(c.op == "restart_control" for c in rig.arm.commands)
         rig.world.part_xyz_m = tuple(grasp_point_base_m(detection(), "camera", rig.cfg))
