@@ -156,6 +156,21 @@ def deploy_plant_config(
                nl=False)
 
 
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="An image file (one scene) or a directory (dataset).")],
+    config: ConfigOpt = None,
+    count: Annotated[int, typer.Option(help="Scenes; > 1 writes a dataset (images + truth.csv).")] = 1,
+    seed: Annotated[int | None, typer.Option(help="Random seed (default: synthetic.seed).")] = None,
+    objects: Annotated[int | None, typer.Option(help="Objects per random scene.")] = None,
+) -> None:
+    """Render synthetic camera images (and their ground truth) from the config."""
+    from agent.synth_cmd import run_synth
+
+    for path in run_synth(config, out, count=count, seed=seed, objects=objects):
+        typer.echo(str(path))
+
+
 @app.command("eval")
 def eval_cmd(
     config: ConfigOpt = None,
@@ -236,6 +251,27 @@ def bench_e2e(
                   cells=tuple(int(c) for c in cells.split(",") if c.strip()), json_out=json_out)
 
 
+@app.command()
+def sim(
+    config: ConfigOpt = None,
+    deliveries: Annotated[int, typer.Option(help="Deliveries per cell.")] = 3,
+    seed: Annotated[int, typer.Option(help="Seed of the delivery poses (reproducible runs).")] = 0,
+    cells: Annotated[int, typer.Option(help="Cells, each with its own mock on 127.0.0.x, agents and cell id.")] = 1,
+    connect: ConnectOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Last stdout line: the run's summary as JSON.")] = False,
+    calibrate: Annotated[bool, typer.Option(help="Run the hand-eye calibration in the simulation first.")] = False,
+    workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
+    base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
+    preview_dir: Annotated[Path | None, typer.Option(help="Save the annotated preview stream here.")] = None,
+) -> None:
+    """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
+    from agent.sim import run_sim
+
+    raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
+                             json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
+                             preview_dir=preview_dir))
+
+
 # ----------------------------------------------------------------------------- robot
 
 
@@ -250,6 +286,51 @@ def mock_ur(
     from robot.mock_ur.server import run_mock_ur
 
     run_mock_ur(host, config, faults, control_port)
+
+
+# ----------------------------------------------------------------------------- robot agent
+
+
+@app.command("robot")
+def robot_cmd(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Log each target and check; move nothing.")] = False,
+    journal: Annotated[Path | None, typer.Option(help="Job journal (SQLite); default: the config's pick.journal_path.")] = None,
+) -> None:
+    """Run the robot agent: DeliveryEvent -> pick -> load the mill; JobStatus on pickcell/{cell_id}/jobs/*."""
+    from robot.node import run_robot
+
+    run_robot(config, connect or [], dry_run=dry_run, journal_path=str(journal) if journal else None)
+
+
+def _calibrate_handeye(
+    config: Annotated[Path, typer.Option("--config", "-c", help="Cell config (TOML); the result is written here.")],
+    connect: ConnectOpt = None,
+    poses: Annotated[int, typer.Option(help="Poses in the fit.")] = 12,
+    holdout: Annotated[int, typer.Option(help="Extra poses kept out of the fit, as the check.")] = 2,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List the poses; move nothing.")] = False,
+) -> None:
+    """Eye-to-hand calibration: move the held target through a grid, solve T_base_camera, gate, write back."""
+    from robot.handeye import run_calibrate_handeye
+
+    raise typer.Exit(run_calibrate_handeye(config, connect or [], poses=poses, holdout=holdout, dry_run=dry_run))
+
+
+calibrate_app.command("handeye")(_calibrate_handeye)
+calibrate_app.command("hand-eye", hidden=True)(_calibrate_handeye)
+
+
+@bench_app.command("robot")
+def bench_robot(
+    deliveries: Annotated[int, typer.Option(help="Deliveries (one full job each).")] = 30,
+    config: ConfigOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """Delivery event -> first motion command (p50/p99), with a settled detection at hand; zenoh baseline."""
+    from robot.bench import run_bench_robot
+
+    raise typer.Exit(run_bench_robot(deliveries, config, json_out=json_out))
 
 
 def main() -> None:

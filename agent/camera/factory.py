@@ -2,7 +2,8 @@
 
 Specs: `synthetic` (the configured synthetic scene), `device:N` (camera index N),
 `file:PATH` (a video file), `stream:URL` (an RTSP/HTTP stream; `file:` with a `://` URL works
-too), `folder:PATH` (the images of a folder, in name order).
+too), `folder:PATH` (the images of a folder, in name order), `mock:HOST[:PORT]` (the simulation: the
+synthetic camera rendering the world of `pickcell mock-ur` at HOST, control port PORT).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from agent.camera.base import FrameSource
 from schemas.config import CellConfig
 from schemas.errors import CameraError
 
-SPEC_HELP = "synthetic | device:N | file:PATH | stream:URL | folder:PATH"
+SPEC_HELP = "synthetic | device:N | file:PATH | stream:URL | folder:PATH | mock:HOST[:PORT]"
 
 
 def _synthetic(arg: str, cfg: CellConfig) -> FrameSource:
@@ -55,8 +56,15 @@ def _folder(arg: str, cfg: CellConfig) -> FrameSource:
     return ImageFolder(Path(arg), loop=cfg.vision.loop_source)
 
 
+def _mock(arg: str, cfg: CellConfig) -> FrameSource:
+    from agent.camera.world import MockWorldCamera, parse_mock_spec
+
+    host, port = parse_mock_spec("mock:" + arg)
+    return MockWorldCamera(cfg, host, port, pace=True)
+
+
 _KINDS: dict[str, Callable[[str, CellConfig], FrameSource]] = {
-    "device": _device, "file": _file, "stream": _stream, "folder": _folder,
+    "device": _device, "file": _file, "stream": _stream, "folder": _folder, "mock": _mock,
 }
 
 

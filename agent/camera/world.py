@@ -1,0 +1,137 @@
+"""`mock:HOST:PORT` frame source: the synthetic camera rendering the mock controller's world.
+
+The simulation's world lives in `pickcell mock-ur` (parts with their true poses, the gripper, the
+mill). This source reads it over the mock's control API and renders the parts lying on the table
+(not those in the gripper — the arm would hide them — nor those inside the mill) through the
+camera's *true* pose (`synthetic.T_table_camera`; in the simulated cell the table frame is the
+robot base frame). The noise-free image is rendered again only when the visible scene changes;
+each frame gets fresh sensor noise from a pre-drawn bank (saturating uint8 add/subtract, < 1 ms).
+
+A control API that does not answer is a camera failure (`CameraError`): the vision agent retries
+with back-off, as with a real camera. The world may also mark the camera as unplugged
+(`world["camera_connected"] == False`, settable through the mock's control API), which the
+simulation's fault tests use.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from agent.camera.base import Frame
+from agent.camera.synthetic import SceneObject, render_scene
+from robot import frames as F
+from schemas.base import now_ns
+from schemas.config import CellConfig
+from schemas.errors import ArmError, CameraError
+
+log = logging.getLogger(__name__)
+
+NOISE_BANK = 8
+
+
+def parse_mock_spec(spec: str) -> tuple[str, int]:
+    """`mock:HOST:PORT` or `mock:HOST` (port 30100) -> (host, port)."""
+    rest = spec.removeprefix("mock:")
+    host, _, port = rest.partition(":")
+    if not host:
+        raise CameraError(f"bad source {spec!r}: expected mock:HOST[:PORT]")
+    try:
+        return host, int(port) if port else 30100
+    except ValueError:
+        raise CameraError(f"bad source {spec!r}: port must be an integer") from None
+
+
+def scene_from_world(cfg: CellConfig, world: dict[str, Any]) -> list[SceneObject]:
+    """The parts lying on the table, as SceneObjects (footprint centre, yaw, lift)."""
+    scene = []
+    for part in world.get("parts", []):
+        if part.get("location") != "table":
+            continue
+        try:
+            spec = cfg.object(part["label"])
+        except KeyError:
+            log.debug("world part %s has label %r that no [[objects]] entry renders", part.get("part_id"), part.get("label"))
+            continue
+        T_base_part = F.pose_to_T(part["pose"])
+        yaw_rad = math.atan2(T_base_part[1, 0], T_base_part[0, 0])
+        top_z_m = float(T_base_part[2, 3])
+        scene.append(SceneObject(spec=spec, x_m=float(T_base_part[0, 3]), y_m=float(T_base_part[1, 3]),
+                                 yaw_rad=yaw_rad, base_z_m=top_z_m - spec.thickness_m))
+    return scene
+
+
+class MockWorldCamera:
+    """A FrameSource over the mock's world (see module docstring)."""
+
+    def __init__(self, cfg: CellConfig, host: str, port: int = 30100, *, pace: bool = True,
+                 seed: int | None = None) -> None:
+        from robot.mock_ur.control import MockControl
+
+        self.cfg = cfg
+        self.source = f"mock:{host}:{port}"
+        self._control = MockControl(host, port, timeout_s=2.0)
+        self._rng = np.random.default_rng(cfg.synthetic.seed if seed is None else seed)
+        self._pace = pace
+        self._period_s = 1.0 / cfg.synthetic.rate_hz
+        self._next_t = time.monotonic()
+        self._seq = 0
+        self._scene_key: tuple | None = None
+        self._base: np.ndarray | None = None
+        self._truth: Any = None
+        self._bank: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._closed = False
+
+    def _noise_bank(self, shape: tuple[int, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+        if self._bank is None:
+            std = self.cfg.synthetic.noise_std
+            bank = []
+            for _ in range(NOISE_BANK):
+                n = np.rint(self._rng.standard_normal(shape, dtype=np.float32) * np.float32(std)).astype(np.int16)
+                bank.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
+            self._bank = bank
+        return self._bank
+
+    def read(self) -> Frame:
+        if self._closed:
+            raise CameraError(f"{self.source}: closed")
+        if self._pace:
+            delay = self._next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)  # pacing a simulated sensor at its frame rate
+            self._next_t = max(self._next_t, time.monotonic()) + self._period_s
+        try:
+            world = self._control.world()
+        except ArmError as e:
+            raise CameraError(f"{self.source}: world not readable: {e}") from None
+        if world.get("camera_connected") is False:
+            raise CameraError(f"{self.source}: camera unplugged (simulated)")
+        stamp_ns = now_ns()
+        scene = scene_from_world(self.cfg, world)
+        key = tuple((o.spec.name, round(o.x_m, 6), round(o.y_m, 6), round(o.yaw_rad, 6), round(o.base_z_m, 6))
+                    for o in scene)
+        if key != self._scene_key:
+            self._base, self._truth = render_scene(self.cfg, scene, None, self._rng, noise=False)
+            self._scene_key = key
+        img = self._base
+        if self.cfg.synthetic.noise_std > 0:
+            pos, neg = self._noise_bank(img.shape)[int(self._rng.integers(NOISE_BANK))]
+            img = cv2.subtract(cv2.add(img, pos), neg)
+        frame = Frame(image_bgr=img, seq=self._seq, stamp_ns=stamp_ns, source=self.source, truth=self._truth)
+        self._seq += 1
+        return frame
+
+    def close(self) -> None:
+        self._closed = True
+        self._control.close()
+
+    def __enter__(self) -> MockWorldCamera:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

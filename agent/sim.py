@@ -1,0 +1,411 @@
+"""`pickcell sim`: the whole cell with no hardware.
+
+Per cell: a mock UR controller (`pickcell mock-ur` on its own 127.0.0.x; it also holds the
+simulated world: parts, gripper, mill), the vision agent (`pickcell vision --source mock:HOST`,
+the synthetic camera rendering that world from the camera's *true* pose `synthetic.T_table_camera`)
+and the robot agent (`pickcell robot`, using the *configured* `handeye.T_base_camera`) — separate
+processes that talk only over Zenoh, as clients of one router (embedded, or `--connect`). This
+process plays the mobile robot: it drops each part at a random pose in `[sim]`'s delivery zone
+(through the mock's control API), publishes the DeliveryEvent until the robot agent acknowledges
+it (`agent.amr.DeliveryTracker`), follows the job to its end, scores the pick against the world's
+truth and, once the part is in the mill, takes it out again (the mill's operator).
+
+stderr: a live progress line per job state change; stdout: the table of jobs, and with `--json`
+a last line `{"deliveries", "loaded", "failed", "jobs": [{"delivery_id", "status", "pick_error_m",
+"cycle_s"}, …]}`. Exit 0 when every delivery was loaded.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import tomlkit
+
+from schemas.bus import ZenohBus, zenoh_config_json
+from schemas.cell import JobState, JobStatus
+from schemas.config import CellConfig, parse_config
+from schemas.errors import ConfigError, PickcellError
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO / "config" / "cell.example.toml"
+
+
+@dataclass
+class JobResult:
+    cell_id: str
+    delivery_id: str
+    status: str
+    pick_error_m: float | None = None
+    cycle_s: float | None = None
+    reason: str | None = None
+    part_pose: list[float] = field(default_factory=list)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _port_open(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def _cli(python: str = sys.executable) -> list[str]:
+    return [python, "-m", "agent.cli"]
+
+
+class Child:
+    """A child process with its stderr in a log file; stopped with SIGTERM, then SIGKILL."""
+
+    def __init__(self, name: str, cmd: list[str], log_path: Path) -> None:
+        self.name, self.cmd, self.log_path = name, cmd, log_path
+        self._log: IO[bytes] = open(log_path, "ab")  # noqa: SIM115 - closed in stop()
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=self._log, env=env)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def tail(self, n_chars: int = 800) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-n_chars:].strip()
+        except OSError:
+            return ""
+
+    def stop(self, timeout_s: float = 8.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        self._log.close()
+
+
+@dataclass
+class Cell:
+    index: int
+    cell_id: str
+    host: str
+    config_path: Path
+    cfg: CellConfig
+    mock: Any = None
+    vision: Child | None = None
+    robot: Child | None = None
+    tracker: Any = None
+    results: list[JobResult] = field(default_factory=list)
+
+
+def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints: list[str],
+                     journal_path: Path, vision_rate_hz: float | None) -> str:
+    """The TOML of one simulated cell: the base config with its cell id, mock host and endpoints."""
+    data = json.loads(json.dumps(base))  # deep copy of plain TOML data
+    data.setdefault("cell", {})["id"] = cell_id
+    data.setdefault("robot", {})["host"] = host
+    data.setdefault("zenoh", {})["connect"] = list(endpoints)
+    data.setdefault("pick", {})["journal_path"] = str(journal_path)
+    vision = data.setdefault("vision", {})
+    vision["source"] = f"mock:{host}"
+    if vision_rate_hz is not None:
+        vision["max_rate_hz"] = vision_rate_hz
+        data.setdefault("synthetic", {})["rate_hz"] = vision_rate_hz
+    data.setdefault("synthetic", {})["scene"] = []
+    return tomlkit.dumps(data)
+
+
+class Progress:
+    """Live progress on stderr: one line per job state change, with a running tally."""
+
+    def __init__(self, total: int, enabled: bool = True) -> None:
+        self.total, self.enabled = total, enabled
+        self.t0 = time.monotonic()
+        self.lock = threading.Lock()
+        self.done: dict[str, str] = {}
+
+    def status(self, cell_id: str, st: JobStatus) -> None:
+        if not self.enabled:
+            return
+        with self.lock:
+            if st.state.terminal:
+                self.done[f"{cell_id}/{st.delivery_id}"] = st.state.value
+            loaded = sum(1 for v in self.done.values() if v == "loaded")
+            extra = f" ({st.reason})" if st.reason else ""
+            step = f" [{st.step}]" if getattr(st, "step", None) else ""
+            print(f"[{time.monotonic() - self.t0:7.1f} s] {cell_id} {st.delivery_id}: {st.state.value}{step}{extra}"
+                  f"   — {len(self.done)}/{self.total} done, {loaded} loaded", file=sys.stderr, flush=True)
+
+
+class Simulation:
+    def __init__(self, config_path: Path | None, *, deliveries: int, seed: int, cells: int,
+                 connect: list[str], calibrate: bool = False, workdir: Path | None = None,
+                 base_host: str = "127.0.0.1", progress: bool = True, preview_dir: Path | None = None) -> None:
+        if deliveries < 0:
+            raise ConfigError(f"--deliveries must be >= 0, got {deliveries}")
+        if not 1 <= cells <= 200:
+            raise ConfigError(f"--cells must be between 1 and 200, got {cells}")
+        path = Path(config_path) if config_path else DEFAULT_CONFIG
+        try:
+            self.base = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config {path} is not valid TOML: {e}") from None
+        self.cfg0 = parse_config(self.base, str(path))
+        if not self.cfg0.objects:
+            raise ConfigError(f"config {path}: [[objects]] is empty: the simulation needs a part to deliver")
+        octets = base_host.split(".")
+        if len(octets) != 4 or octets[0] != "127":
+            raise ConfigError(f"--base-host must be a loopback address 127.x.y.z, got {base_host!r}")
+        self.base_octets = [int(o) for o in octets]
+        self.deliveries, self.seed, self.n_cells = deliveries, seed, cells
+        self.connect, self.calibrate = list(connect), calibrate
+        self.own_workdir = workdir is None
+        self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="pickcell-sim-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.preview_dir = preview_dir
+        self.router: Child | None = None
+        self.cells: list[Cell] = []
+        self.bus: ZenohBus | None = None
+        self.progress = Progress(deliveries * cells, progress)
+        self.label = self.cfg0.sim.label or self.cfg0.objects[0].name
+        try:
+            self.spec = self.cfg0.object(self.label)
+        except KeyError:
+            raise ConfigError(f"sim.label: {self.label!r} is not among the configured objects") from None
+
+    # ------------------------------------------------------------------ processes
+
+    def _host(self, i: int) -> str:
+        a, b, c, d = self.base_octets
+        n = d + i
+        return f"{a}.{b}.{c + n // 256}.{n % 256}"
+
+    def start(self) -> None:
+        from robot.mock_ur.launcher import MockUR
+
+        if self.connect:
+            endpoints = self.connect
+        else:
+            port = _free_port()
+            endpoints = [f"tcp/127.0.0.1:{port}"]
+            self.router = Child("router", [*_cli(), "router", "--listen", endpoints[0]], self.workdir / "router.log")
+            deadline = time.monotonic() + 15
+            while not _port_open("127.0.0.1", port):
+                if not self.router.alive() or time.monotonic() > deadline:
+                    raise PickcellError(f"the embedded router did not start: {self.router.tail()}")
+                time.sleep(0.05)
+        self.endpoints = endpoints
+        # More cells than cores: fewer frames per second per camera keeps the machine responsive.
+        rate = None if self.n_cells == 1 else max(5.0, min(self.cfg0.vision.max_rate_hz, 40.0 / self.n_cells))
+        for i in range(self.n_cells):
+            cell_id = self.cfg0.cell.id if self.n_cells == 1 else f"{self.cfg0.cell.id}-{i + 1}"
+            host = self._host(i)
+            cdir = self.workdir / cell_id
+            cdir.mkdir(exist_ok=True)
+            text = cell_config_text(self.base, cell_id=cell_id, host=host, endpoints=endpoints,
+                                    journal_path=cdir / "jobs.sqlite3", vision_rate_hz=rate)
+            cpath = cdir / "cell.toml"
+            cpath.write_text(text, encoding="utf-8")
+            cell = Cell(i, cell_id, host, cpath, parse_config(tomllib.loads(text), str(cpath)))
+            self.cells.append(cell)
+            cell.mock = MockUR(host, config_path=cpath)
+            cell.mock.start()
+        self.bus = ZenohBus(zenoh_config_json(connect=endpoints))
+        from agent.amr import DeliveryTracker
+
+        for cell in self.cells:
+            cdir = cell.config_path.parent
+            vcmd = [*_cli(), "vision", "--config", str(cell.config_path), "--connect", self.endpoints[0]]
+            if self.preview_dir is not None:
+                vcmd += ["--preview-dir", str(self.preview_dir / cell.cell_id)]
+            cell.vision = Child(f"vision {cell.cell_id}", vcmd, cdir / "vision.log")
+            if self.calibrate:
+                self._calibrate(cell)
+            cell.robot = Child(f"robot {cell.cell_id}", [*_cli(), "robot", "--config", str(cell.config_path),
+                                                         "--connect", self.endpoints[0]], cdir / "robot.log")
+            cell.tracker = DeliveryTracker(self.bus, cell.cell_id,
+                                           on_status=lambda st, c=cell.cell_id: self.progress.status(c, st))
+
+    def _calibrate(self, cell: Cell) -> None:
+        r = subprocess.run([*_cli(), "calibrate", "handeye", "--config", str(cell.config_path), "--connect",
+                            self.endpoints[0]], cwd=REPO, capture_output=True, text=True, timeout=600)
+        (cell.config_path.parent / "calibrate.log").write_text(r.stdout + r.stderr)
+        if r.returncode != 0:
+            raise PickcellError(f"hand-eye calibration of {cell.cell_id} failed: {r.stderr.strip()[-400:]}")
+        cell.cfg = parse_config(tomllib.loads(cell.config_path.read_text()), str(cell.config_path))
+        print(f"{cell.cell_id}: hand-eye calibrated: {r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ''}",
+              file=sys.stderr, flush=True)
+
+    def stop(self) -> None:
+        # Robot agents first: their RTDE control clients must disconnect before the mocks go
+        # (a 1.6.5 control client whose link dies may crash in its reconnect loop).
+        for cell in self.cells:
+            if cell.tracker is not None:
+                cell.tracker.close()
+        for cell in self.cells:
+            if cell.robot is not None:
+                cell.robot.stop()
+        for cell in self.cells:
+            if cell.vision is not None:
+                cell.vision.stop()
+        for cell in self.cells:
+            if cell.mock is not None:
+                cell.mock.stop()
+        if self.bus is not None:
+            self.bus.close()
+        if self.router is not None:
+            self.router.stop()
+        if self.own_workdir and os.environ.get("PICKCELL_SIM_KEEP") is None:
+            shutil.rmtree(self.workdir, ignore_errors=True)
+
+    # ------------------------------------------------------------------ deliveries
+
+    def _random_pose(self, rng: np.random.Generator) -> list[float]:
+        s = self.cfg0.sim
+        x = float(rng.uniform(s.delivery_zone_min_m[0], s.delivery_zone_max_m[0]))
+        y = float(rng.uniform(s.delivery_zone_min_m[1], s.delivery_zone_max_m[1]))
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        return [x, y, self.cfg0.mock.table_z_m + self.spec.thickness_m, 0.0, 0.0, yaw]
+
+    def _score(self, cell: Cell, part_id: str, pose: list[float], since_s: float) -> float | None:
+        """Distance between the TCP at grasp (the gripper closing on this part) and its true grasp point."""
+        grasp = np.array(pose[:3]) - np.array([0.0, 0.0, cell.cfg.pick.grasp_depth_m])
+        for ev in cell.mock.control.events(since=since_s, types=["gripper"]):
+            if ev.get("state") == "closed" and ev.get("part_id") == part_id:
+                return float(np.linalg.norm(np.array(ev["tcp_pose"][:3]) - grasp))
+        return None
+
+    def _check_alive(self, cell: Cell) -> None:
+        for child in (cell.vision, cell.robot):
+            if child is not None and not child.alive():
+                raise PickcellError(f"{child.name} exited with code {child.proc.returncode}: {child.tail()}")
+
+    def run_cell(self, cell: Cell) -> None:
+        rng = np.random.default_rng([self.seed, cell.index])
+        s = self.cfg0.sim
+        for k in range(self.deliveries):
+            delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
+            part_id = f"part-{delivery_id}"
+            pose = self._random_pose(rng)
+            res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
+            cell.results.append(res)
+            try:
+                self._check_alive(cell)
+                t_drop = time.monotonic()
+                cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
+                                             depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
+                cell.tracker.deliver(delivery_id, label=self.label, timeout_s=s.ack_timeout_s)
+                st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
+                res.cycle_s = time.monotonic() - t_drop
+                if st is None or not st.state.terminal:
+                    res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
+                else:
+                    res.status, res.reason = st.state.value, st.reason
+                res.pick_error_m = self._score(cell, part_id, pose, t_drop)
+            except PickcellError as e:
+                res.reason = str(e)
+                log.error("%s %s: %s", cell.cell_id, delivery_id, e)
+            finally:
+                self._clear_part(cell, part_id)
+            if res.status != JobState.LOADED.value and not all(c.alive() for c in (cell.vision, cell.robot) if c):
+                break
+
+    def _clear_part(self, cell: Cell, part_id: str) -> None:
+        """The mill's operator takes the part out (or the table is cleared after a failed job)."""
+        try:
+            part = cell.mock.control.part(part_id)
+        except PickcellError:
+            return
+        if part.get("location") in ("vise", "table"):
+            cell.mock.control.remove_part(part_id)
+
+    def run(self) -> list[JobResult]:
+        threads = [threading.Thread(target=self.run_cell, args=(c,), name=f"sim-{c.cell_id}", daemon=True)
+                   for c in self.cells]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return [r for c in self.cells for r in c.results]
+
+
+def summary(results: list[JobResult], deliveries_total: int) -> dict[str, Any]:
+    loaded = sum(1 for r in results if r.status == "loaded")
+    return {
+        "deliveries": deliveries_total,
+        "loaded": loaded,
+        "failed": deliveries_total - loaded,
+        "jobs": [{"delivery_id": r.delivery_id, "status": r.status,
+                  "pick_error_m": None if r.pick_error_m is None else round(r.pick_error_m, 6),
+                  "cycle_s": None if r.cycle_s is None else round(r.cycle_s, 3),
+                  "cell_id": r.cell_id, "reason": r.reason} for r in results],
+    }
+
+
+def table(results: list[JobResult]) -> str:
+    rows = [f"{'cell':<10} {'delivery':<22} {'status':<9} {'pick_err_mm':>11} {'cycle_s':>8}  reason"]
+    for r in results:
+        err = "-" if r.pick_error_m is None else f"{r.pick_error_m * 1000:.2f}"
+        cyc = "-" if r.cycle_s is None else f"{r.cycle_s:.1f}"
+        rows.append(f"{r.cell_id:<10} {r.delivery_id:<22} {r.status:<9} {err:>11} {cyc:>8}  {r.reason or ''}")
+    errs = [r.pick_error_m for r in results if r.pick_error_m is not None]
+    cycles = [r.cycle_s for r in results if r.status == "loaded" and r.cycle_s is not None]
+    loaded = sum(1 for r in results if r.status == "loaded")
+    rows.append(f"loaded {loaded}/{len(results)}"
+                + (f"; pick error mean {np.mean(errs) * 1000:.2f} mm, max {np.max(errs) * 1000:.2f} mm" if errs else "")
+                + (f"; cycle mean {np.mean(cycles):.1f} s" if cycles else ""))
+    return "\n".join(rows)
+
+
+def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cells: int = 1,
+            connect: list[str] | None = None, json_out: bool = False, calibrate: bool = False,
+            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None) -> int:
+    sim = Simulation(config_path, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
+                     calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir)
+    stop_requested = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop_requested.set()
+        raise KeyboardInterrupt
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM,)}
+    try:
+        sim.start()
+        results = sim.run()
+    except KeyboardInterrupt:
+        print("pickcell sim: interrupted, stopping the cell", file=sys.stderr)
+        results = [r for c in sim.cells for r in c.results]
+    finally:
+        sim.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    out = summary(results, deliveries * cells)
+    print(table(results), flush=True)
+    if json_out:
+        print(json.dumps(out), flush=True)
+    return 0 if out["loaded"] == out["deliveries"] and not stop_requested.is_set() else 1
