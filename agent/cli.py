@@ -229,11 +229,12 @@ def bench_node(
 def bench_vision(
     frames: Annotated[int, typer.Option(help="Frames per resolution.")] = 300,
     config: ConfigOpt = None,
+    files: Annotated[int, typer.Option(help="1280x720 files for the process-to-process run.")] = 300,
 ) -> None:
     """Per-frame latency at 640x480 and 1280x720 against the bare seed pipeline."""
     from agent.bench import run_bench_vision
 
-    run_bench_vision(frames, config)
+    run_bench_vision(frames, config, files=files)
 
 
 @bench_app.command("e2e")

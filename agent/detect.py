@@ -109,7 +109,7 @@ class ColourDetector:
         """All candidates of all objects in a BGR image as captured (distorted)."""
         H, W = image_bgr.shape[:2]
         s = self.step
-        small = image_bgr if s == 1 else cv2.resize(image_bgr, (W // s, H // s), interpolation=cv2.INTER_AREA)
+        small = image_bgr if s == 1 else cv2.resize(image_bgr, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
         hsv_small = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
         min_area = self.cfg.detector.min_area_px
         out = []
@@ -152,17 +152,17 @@ class ColourDetector:
         # the linear colour signal: 0 on the background, 1 on the object
         inner = cv2.erode(mask, self.kernel, iterations=2)
         outer = cv2.dilate(mask, self.kernel, iterations=3)
-        pf = patch.reshape(-1, 3).astype(np.float32)
-        m_in, m_out = inner.reshape(-1) > 0, outer.reshape(-1) == 0
-        if m_in.sum() < 4 or m_out.sum() < 4:
+        if cv2.countNonZero(inner) < 4 or cv2.countNonZero(outer) > outer.size - 4:
             return None
-        obj, bg = pf[m_in].mean(axis=0), pf[m_out].mean(axis=0)
+        obj = np.array(cv2.mean(patch, mask=inner)[:3])
+        bg = np.array(cv2.mean(patch, mask=cv2.bitwise_not(outer))[:3])
         diff = obj - bg
         n2 = float(diff @ diff)
         if n2 < 100.0:  # < 10 levels of colour difference: no usable edge
             return None
         d = diff / n2
-        signal = (pf @ d - float(bg @ d)).reshape(mask.shape).astype(np.float32)
+        m = np.array([[d[0], d[1], d[2], -float(bg @ d)]], np.float32)
+        signal = cv2.transform(patch.astype(np.float32), m)
 
         pts = c.reshape(-1, 2).astype(np.float64)
         k = 2

@@ -111,7 +111,10 @@ def fit_circle(pts: np.ndarray, iterations: int = 4) -> CircleFit | None:
     q = p - m
     A = np.column_stack([q[:, 0], q[:, 1], np.ones(len(q))])
     b = (q ** 2).sum(axis=1)
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    try:
+        sol = np.linalg.solve(A.T @ A, A.T @ b)
+    except np.linalg.LinAlgError:
+        return None
     c = sol[:2] / 2
     r2 = sol[2] + c @ c
     if r2 <= 0:
@@ -123,7 +126,7 @@ def fit_circle(pts: np.ndarray, iterations: int = 4) -> CircleFit | None:
         dist[dist == 0] = 1e-12
         res = dist - r
         J = np.column_stack([-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(q))])
-        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        step = np.linalg.solve(J.T @ J, -(J.T @ res))
         c = c + step[:2]
         r = r + step[2]
     d = q - c
@@ -152,7 +155,7 @@ def _side_masks(nrm: np.ndarray, theta: float, cos_tol: float) -> list[np.ndarra
 
 def fit_rectangle(pts: np.ndarray, normals: np.ndarray, use: np.ndarray, *, theta_hint: float | None = None,
                   half_u: float | None = None, half_v: float | None = None, min_side_points: int = 6,
-                  corner_keep: float = 0.75, iterations: int = 3) -> RectFit | None:
+                  corner_keep: float = 0.75, iterations: int = 4) -> RectFit | None:
     """Fit a rectangle to edge points with outward normals.
 
     Edges are told apart by their normals (the four directions of a rectangle); only the points
@@ -168,7 +171,7 @@ def fit_rectangle(pts: np.ndarray, normals: np.ndarray, use: np.ndarray, *, thet
     if len(p) < 2 * min_side_points:
         return None
     phi = np.arctan2(nrm[:, 1], nrm[:, 0])
-    theta = float(np.angle(np.exp(4j * phi).sum()) / 4)
+    theta = float(np.angle(np.exp(4j * phi[use if use.sum() >= 2 * min_side_points else slice(None)]).sum()) / 4)
     if theta_hint is not None:
         cands = [theta + k * math.pi / 2 for k in range(4)]
         theta = min(cands, key=lambda t: abs(math.sin(t - theta_hint)))
@@ -176,7 +179,8 @@ def fit_rectangle(pts: np.ndarray, normals: np.ndarray, use: np.ndarray, *, thet
     c = p.mean(axis=0)
     cos_tol = math.cos(math.radians(25))
     result = None
-    for _ in range(iterations):
+    for it in range(iterations):
+        last = it == iterations - 1
         u = np.array([math.cos(theta), math.sin(theta)])
         v = np.array([-u[1], u[0]])
         a_u, a_v = (p - c) @ u, (p - c) @ v
@@ -237,7 +241,12 @@ def fit_rectangle(pts: np.ndarray, normals: np.ndarray, use: np.ndarray, *, thet
                 centre_uv.append(o_minus + half)
                 lengths.append(None)
             else:
+                centre_uv.append(None)
+                lengths.append(None)
+        if None in centre_uv:
+            if last:
                 return None
+            continue  # the orientation improved: classify the edges again
         c = c + centre_uv[0] * u + centre_uv[1] * v
         # residuals of the used points to their edge lines
         res = []

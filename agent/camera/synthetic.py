@@ -372,6 +372,24 @@ def visible_table_region(cfg: CellConfig, T_table_camera: np.ndarray, z_m: float
     return float(p[0].min()), float(p[1].min()), float(p[0].max()), float(p[1].max())
 
 
+def markers_in_view(cfg: CellConfig, T_table_camera: np.ndarray, margin_px: float = 10.0) -> bool:
+    """Are all configured markers (with their white margin) wholly inside the image?"""
+    if cfg.workspace is None:
+        return True
+    lens = _Lens(cfg)
+    T_ct = np.linalg.inv(np.asarray(T_table_camera, float))
+    half = cfg.workspace.marker_size_m * 0.75
+    pts = np.array([[m.x_m + sx * half, m.y_m + sy * half, 0.0] for m in cfg.workspace.markers
+                    for sx in (-1, 1) for sy in (-1, 1)])
+    p_cam = pts @ T_ct[:3, :3].T + T_ct[:3, 3]
+    if np.any(p_cam[:, 2] <= 0):
+        return False
+    px = lens.project(T_ct, pts)
+    return bool(px[:, 0].min() >= margin_px and px[:, 1].min() >= margin_px
+                and px[:, 0].max() <= cfg.camera.width - 1 - margin_px
+                and px[:, 1].max() <= cfg.camera.height - 1 - margin_px)
+
+
 def random_scene(cfg: CellConfig, rng: np.random.Generator, count: int,
                  T_table_camera: np.ndarray | None = None, specs: Sequence[ObjectSpec] | None = None,
                  margin_px: float = 12.0, gap_m: float = 0.01, max_tries: int = 2000) -> list[SceneObject]:
