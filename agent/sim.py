@@ -300,6 +300,16 @@ class Simulation:
                 return float(np.linalg.norm(np.array(ev["tcp_pose"][:3]) - grasp))
         return None
 
+    def _controller_story(self, cell: Cell, since_s: float) -> str:
+        """What the controller itself said about a failed job (protective stops, script ends)."""
+        try:
+            evs = cell.mock.control.events(since=since_s, types=["protective_stop", "program", "estop", "watchdog"])
+        except PickcellError:
+            return ""
+        notes = [f"{e['type']}: {e.get('reason') or e.get('state') or ''}".strip() for e in evs
+                 if e["type"] != "program" or e.get("state") == "stopped"]
+        return f" [controller: {'; '.join(notes[:3])}]" if notes else ""
+
     def _check_alive(self, cell: Cell) -> None:
         for child in (cell.vision, cell.robot):
             if child is not None and not child.alive():
@@ -327,6 +337,8 @@ class Simulation:
                 else:
                     res.status, res.reason = st.state.value, st.reason
                 res.pick_error_m = self._score(cell, part_id, pose, t_drop)
+                if res.status != JobState.LOADED.value:
+                    res.reason = (res.reason or "") + self._controller_story(cell, t_drop)
             except PickcellError as e:
                 res.reason = str(e)
                 log.error("%s %s: %s", cell.cell_id, delivery_id, e)
