@@ -7,6 +7,7 @@ clock as `time.monotonic()` in any process on this machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import threading
@@ -63,10 +64,8 @@ class MockControl:
     def close_locked(self) -> None:
         for obj in (self._file, self._sock):
             if obj is not None:
-                try:
+                with contextlib.suppress(OSError):
                     obj.close()
-                except OSError:
-                    pass
         self._sock = self._file = None
 
     def close(self) -> None:

@@ -248,22 +248,27 @@ class Controller:
     # ------------------------------------------------------------------ control cycle
 
     def tick(self, now_s: float) -> None:
-        dt = self.period_s
         self._timed_faults(now_s)
         if self.runtime_state == PLAYING:
             self._script_cycle(now_s)
             self._watchdog(now_s)
         q_prev = self.q.copy()
         moving = False
+        step = 0.0
         if self.motion is not None:
             moving = True
-            step = (now_s - self.motion_last_s) * self.mock.speed_scale * self.speed_fraction / self.slow_factor
+            # motion time: wall time scaled by [mock] speed_scale, the speed slider and slow_moves;
+            # speeds are reported and limited per motion second (the arm's physical speeds)
+            step = max(0.0, (now_s - self.motion_last_s) * self.mock.speed_scale * self.speed_fraction
+                       / self.slow_factor)
             self.motion_last_s = now_s
-            self.motion_elapsed_s += max(0.0, step)
-            self._advance_motion(now_s)
-        self.qd = (self.q - q_prev) / dt if moving else np.zeros(6)
+            self.motion_elapsed_s += step
+            self._advance_motion(now_s, step)
+        # at rest once a motion has ended (a finite difference would report its last step)
+        still = not moving or self.motion is None or step <= 0.0
+        self.qd = np.zeros(6) if still else (self.q - q_prev) / step
         if moving:
-            self._update_tcp(dt, moving=True)
+            self._update_tcp(step, moving=not still)
         elif any(self.tcp_speed):
             self.tcp_speed = (0.0,) * 6
         world_bits = self.world.update(now_s, self.do_bits, self.T_base_tcp)
@@ -282,7 +287,7 @@ class Controller:
             self._end_program("custom script finished")
         self._refresh_values(now_s)
 
-    def _advance_motion(self, now_s: float) -> None:
+    def _advance_motion(self, now_s: float, step_s: float) -> None:
         mot = self.motion
         if mot is None:
             return
@@ -299,7 +304,7 @@ class Controller:
         if q_new is None:
             self._halt_program(f"{mot.kind}: no inverse kinematics solution along the path")
             return
-        reason = self._violation(q_new)
+        reason = self._violation(q_new, step_s)
         if reason is not None:
             self.protective_stop(reason)
             return
@@ -310,13 +315,14 @@ class Controller:
         if mot.done:
             self._finish_motion("arrived" if mot.kind != "stop" else "stopped")
 
-    def _violation(self, q_new: np.ndarray) -> str | None:
+    def _violation(self, q_new: np.ndarray, step_s: float) -> str | None:
         if not K.within_joint_limits(q_new):
             return f"joint limit: q = {np.round(q_new, 4).tolist()}"
         dq = np.abs(q_new - self.q)
-        limit = np.asarray(K.QD_MAX_RADPS) * self.period_s * 1.5 * max(1.0, self.mock.speed_scale)
-        if np.any(dq > limit + 0.02):
-            return f"joint speed limit: step {np.round(dq, 4).tolist()} rad in one cycle"
+        # the joint speed limit (with margin) per motion second; a jump of more than 0.02 rad
+        # in a cycle with no time step would be an IK branch flip
+        if np.any(dq > np.asarray(K.QD_MAX_RADPS) * 1.5 * step_s + 0.02):
+            return f"joint speed limit: {np.round(dq / max(step_s, 1e-9), 3).tolist()} rad/s"
         p = (K.fk(q_new) @ self.T_flange_tcp)[:3, 3]
         lo, hi = self.mock.safety_min_m, self.mock.safety_max_m
         if not all(lo[i] <= p[i] <= hi[i] for i in range(3)):

@@ -79,7 +79,7 @@ class MockUR:
         if _port_open(self.host, 30004) or _port_open(self.host, self.control_port):
             raise ArmError(f"{self.host} already serves RTDE or the control port: another mock-ur is running "
                            "there; use another 127.0.0.x")
-        self._stderr = tempfile.TemporaryFile()
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - lives as long as the child
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.proc = subprocess.Popen(self.command(), cwd=REPO, stdin=subprocess.DEVNULL,

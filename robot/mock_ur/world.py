@@ -156,15 +156,15 @@ class World:
         self.prev_do = do_bits
 
         # gripper
+        # level-triggered like a PLC scan: the gripper, door and vise follow their output's level
         close = bool(do_bits >> g.close_output_bit & 1)
-        if changed >> g.close_output_bit & 1:
-            if close:
-                self.gripper_state, self.gripper_t_s = "closing", now_s + mk.gripper_close_s
-                self.emit("gripper", state="closing", tcp_pose=F.T_to_pose(T_base_tcp))
-            else:
-                self._release(now_s)
-                self.gripper_state, self.gripper_t_s = "opening", now_s + mk.gripper_close_s
-                self.emit("gripper", state="opening", tcp_pose=F.T_to_pose(T_base_tcp))
+        if close and self.gripper_state in ("open", "opening"):
+            self.gripper_state, self.gripper_t_s = "closing", now_s + mk.gripper_close_s
+            self.emit("gripper", state="closing", tcp_pose=F.T_to_pose(T_base_tcp))
+        elif not close and self.gripper_state in ("closed", "closing"):
+            self._release(now_s)
+            self.gripper_state, self.gripper_t_s = "opening", now_s + mk.gripper_close_s
+            self.emit("gripper", state="opening", tcp_pose=F.T_to_pose(T_base_tcp))
         if self.gripper_state == "closing" and now_s >= self.gripper_t_s:
             self.gripper_state = "closed"
             part = self._grasp_candidate()
@@ -188,16 +188,16 @@ class World:
 
         # mill door
         want_open = bool(do_bits >> m.door_open_output_bit & 1)
-        if changed >> m.door_open_output_bit & 1:
-            if want_open and self.door in ("closed", "closing"):
-                if self.door_stuck:
+        if want_open and self.door in ("closed", "closing"):
+            if self.door_stuck:
+                if changed >> m.door_open_output_bit & 1:
                     self.emit("mill", state="door_stuck")
-                else:
-                    self.door, self.door_t_s = "opening", now_s + mk.door_move_s
-                    self.emit("mill", state="door_opening")
-            elif not want_open and self.door in ("open", "opening"):
-                self.door, self.door_t_s = "closing", now_s + mk.door_move_s
-                self.emit("mill", state="door_closing")
+            else:
+                self.door, self.door_t_s = "opening", now_s + mk.door_move_s
+                self.emit("mill", state="door_opening")
+        elif not want_open and self.door in ("open", "opening"):
+            self.door, self.door_t_s = "closing", now_s + mk.door_move_s
+            self.emit("mill", state="door_closing")
         if self.door == "opening" and now_s >= self.door_t_s:
             self.door = "open"
             self.cycle_complete = False
@@ -208,13 +208,12 @@ class World:
 
         # vise
         clamp = bool(do_bits >> m.vise_clamp_output_bit & 1)
-        if changed >> m.vise_clamp_output_bit & 1:
-            if clamp:
-                self.vise, self.vise_t_s = "clamping", now_s + mk.clamp_s
-                self.emit("mill", state="vise_clamping")
-            else:
-                self.vise, self.vise_t_s = "unclamping", now_s + mk.clamp_s
-                self.emit("mill", state="vise_unclamping")
+        if clamp and self.vise in ("unclamped", "unclamping"):
+            self.vise, self.vise_t_s = "clamping", now_s + mk.clamp_s
+            self.emit("mill", state="vise_clamping")
+        elif not clamp and self.vise in ("clamped", "clamping"):
+            self.vise, self.vise_t_s = "unclamping", now_s + mk.clamp_s
+            self.emit("mill", state="vise_unclamping")
         if self.vise == "clamping" and now_s >= self.vise_t_s:
             self.vise = "clamped"
             self.emit("mill", state="vise_clamped", part_id=self._part_in_vise())
