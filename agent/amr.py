@@ -37,6 +37,7 @@ class DeliveryTracker:
         self.latest: dict[str, JobStatus] = {}  # delivery_id -> newest status seen
         self.history: dict[str, list[JobStatus]] = {}  # delivery_id -> every status, in arrival order
         self._on_status = on_status
+        self._events: dict[str, DeliveryEvent] = {}
         self._sub = bus.subscribe(keys.jobs_wildcard(cell_id), JobStatus, self._status)
 
     def _status(self, st: JobStatus) -> None:
@@ -56,6 +57,7 @@ class DeliveryTracker:
         """Publish the event until a JobStatus for it arrives; return that status."""
         event = DeliveryEvent(cell_id=self.cell_id, stamp_ns=now_ns(), delivery_id=delivery_id,
                               label=label, amr_id=amr_id)
+        self._events[delivery_id] = event
         key = keys.delivery_key(self.cell_id)
         deadline_ns = now_ns() + int(timeout_s * 1e9)
         sends = 0
@@ -76,18 +78,36 @@ class DeliveryTracker:
                 self._cond.wait(retry_s)
             return self.latest[delivery_id]
 
-    def wait_terminal(self, delivery_id: str, timeout_s: float) -> JobStatus | None:
-        """Block until that delivery's job reaches loaded, failed or rejected (or the timeout)."""
+    def wait_terminal(self, delivery_id: str, timeout_s: float, resend_s: float = 3.0) -> JobStatus | None:
+        """Block until that delivery's job reaches loaded, failed or rejected (or the timeout).
+
+        A JobStatus published while the router is down is lost. So when no new status has come
+        for `resend_s`, the same DeliveryEvent is sent again: the robot agent answers a repeat with
+        the job's current status (and never starts a second job for it).
+        """
         deadline_ns = now_ns() + int(timeout_s * 1e9)
+        key = keys.delivery_key(self.cell_id)
         with self._cond:
+            last_change_ns, seen = now_ns(), len(self.history.get(delivery_id, []))
             while True:
                 st = self.latest.get(delivery_id)
                 if st is not None and st.state.terminal:
                     return st
-                left_s = (deadline_ns - now_ns()) / 1e9
-                if left_s <= 0:
+                t_ns = now_ns()
+                if t_ns >= deadline_ns:
                     return st
-                self._cond.wait(min(left_s, 0.5))
+                n = len(self.history.get(delivery_id, []))
+                if n != seen:
+                    seen, last_change_ns = n, t_ns
+                elif t_ns - last_change_ns > resend_s * 1e9 and delivery_id in self._events:
+                    log.info("delivery %s: no status for %.1f s, asking again", delivery_id, resend_s)
+                    last_change_ns = t_ns
+                    self._cond.release()
+                    try:
+                        self._bus.publish(key, self._events[delivery_id], reliable=True)
+                    finally:
+                        self._cond.acquire()
+                self._cond.wait(min((deadline_ns - t_ns) / 1e9, 0.5))
 
     def close(self) -> None:
         self._sub.undeclare()

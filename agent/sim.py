@@ -17,6 +17,7 @@ a last line `{"deliveries", "loaded", "failed", "jobs": [{"delivery_id", "status
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -315,45 +316,47 @@ class Simulation:
             if child is not None and not child.alive():
                 raise PickcellError(f"{child.name} exited with code {child.proc.returncode}: {child.tail()}")
 
+    def deliver_one(self, cell: Cell, k: int, rng: np.random.Generator) -> JobResult:
+        """Drop part k at a random pose, deliver it, follow the job to its end, score it."""
+        s = self.cfg0.sim
+        delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
+        part_id = f"part-{delivery_id}"
+        pose = self._random_pose(rng)
+        res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
+        cell.results.append(res)
+        try:
+            self._check_alive(cell)
+            t_drop = time.monotonic()
+            cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
+                                         depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
+            cell.tracker.deliver(delivery_id, label=self.label, timeout_s=s.ack_timeout_s)
+            st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
+            res.cycle_s = time.monotonic() - t_drop
+            if st is None or not st.state.terminal:
+                res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
+            else:
+                res.status, res.reason = st.state.value, st.reason
+            res.pick_error_m = self._score(cell, part_id, pose, t_drop)
+            if res.status != JobState.LOADED.value:
+                res.reason = (res.reason or "") + self._controller_story(cell, t_drop)
+        except PickcellError as e:
+            res.reason = str(e)
+            log.error("%s %s: %s", cell.cell_id, delivery_id, e)
+        finally:
+            self._clear_part(cell, part_id)
+        return res
+
     def run_cell(self, cell: Cell) -> None:
         rng = np.random.default_rng([self.seed, cell.index])
-        s = self.cfg0.sim
         for k in range(self.deliveries):
-            delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
-            part_id = f"part-{delivery_id}"
-            pose = self._random_pose(rng)
-            res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
-            cell.results.append(res)
-            try:
-                self._check_alive(cell)
-                t_drop = time.monotonic()
-                cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
-                                             depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
-                cell.tracker.deliver(delivery_id, label=self.label, timeout_s=s.ack_timeout_s)
-                st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
-                res.cycle_s = time.monotonic() - t_drop
-                if st is None or not st.state.terminal:
-                    res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
-                else:
-                    res.status, res.reason = st.state.value, st.reason
-                res.pick_error_m = self._score(cell, part_id, pose, t_drop)
-                if res.status != JobState.LOADED.value:
-                    res.reason = (res.reason or "") + self._controller_story(cell, t_drop)
-            except PickcellError as e:
-                res.reason = str(e)
-                log.error("%s %s: %s", cell.cell_id, delivery_id, e)
-            finally:
-                self._clear_part(cell, part_id)
+            res = self.deliver_one(cell, k, rng)
             if res.status != JobState.LOADED.value and not all(c.alive() for c in (cell.vision, cell.robot) if c):
                 break
 
     def _clear_part(self, cell: Cell, part_id: str) -> None:
-        """The mill's operator takes the part out (or the table is cleared after a failed job)."""
-        try:
-            part = cell.mock.control.part(part_id)
-        except PickcellError:
-            return
-        if part.get("location") in ("vise", "table"):
+        """The mill's operator takes the part out of the vise (or clears the table, or the gripper,
+        after a failed job), so that the next delivery starts from a clean cell."""
+        with contextlib.suppress(PickcellError):  # already gone, or never placed
             cell.mock.control.remove_part(part_id)
 
     def run(self) -> list[JobResult]:

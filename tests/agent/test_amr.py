@@ -45,3 +45,16 @@ def test_terminal_wait_and_timeout():
                                                          state=JobState.LOADED))
     assert tracker.wait_terminal("d-3", 1).state is JobState.LOADED
     assert tracker.wait_terminal("d-4", 0.01) is None
+
+
+def test_lost_terminal_status_is_asked_for_again():
+    """The robot's 'loaded' was published while the router was down: a repeat of the event gets it."""
+    bus = InMemoryBus()
+    robot = LossyRobot(bus, "c1", lose=0)
+    tracker = DeliveryTracker(bus, "c1")
+    tracker.deliver("d-5", retry_s=0.01, timeout_s=5)
+    # the job ends, but its status never reaches the tracker (lost in the outage)
+    robot.jobs["d-5"] = robot.jobs["d-5"].model_copy(update={"state": JobState.LOADED, "stamp_ns": now_ns()})
+    st = tracker.wait_terminal("d-5", timeout_s=5, resend_s=0.05)
+    assert st is not None and st.state is JobState.LOADED
+    assert robot.seen >= 2 and list(robot.jobs) == ["d-5"]
