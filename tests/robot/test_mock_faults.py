@@ -1,0 +1,310 @@
+"""Fault injection and safety in the mock, seen through the real ur_rtde 1.6.5 clients."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from robot.mock_ur.launcher import MockUR
+from tests.conftest import REPO, pickcell_cmd, wait_for
+
+pytestmark = pytest.mark.integration
+
+HOST = "127.0.0.33"
+
+
+@pytest.fixture(scope="module")
+def mock():
+    with MockUR(HOST) as m:
+        yield m
+
+
+@pytest.fixture
+def fresh(mock):
+    mock.control.reset()
+    return mock
+
+
+@pytest.fixture
+def recv(fresh):
+    import rtde_receive
+
+    r = rtde_receive.RTDEReceiveInterface(HOST)
+    try:
+        yield r
+    finally:
+        r.disconnect()
+
+
+@pytest.fixture
+def ctl(fresh):
+    import rtde_control
+
+    c = rtde_control.RTDEControlInterface(HOST)
+    try:
+        yield c
+    finally:
+        c.disconnect()
+
+
+@pytest.fixture
+def dash(fresh):
+    import dashboard_client
+
+    d = dashboard_client.DashboardClient(HOST)
+    d.connect()
+    try:
+        yield d
+    finally:
+        d.disconnect()
+
+
+def _down(recv, dz_m=0.05):
+    p = list(recv.getActualTCPPose())
+    p[2] -= dz_m
+    return p
+
+
+def test_receive_link_drop_then_reconnect_restores_the_stream(fresh, recv, ctl):
+    assert recv.isConnected()
+    fresh.control.inject("drop_rtde", which="receive")
+    wait_for(lambda: not recv.isConnected(), 3, what="the receive interface to report disconnected")
+    assert ctl.isConnected() and ctl.isProgramRunning()  # only the receive link was dropped
+    assert recv.reconnect()
+    assert recv.isConnected()
+    t0 = recv.getTimestamp()
+    wait_for(lambda: recv.getTimestamp() > t0 + 0.05, 2, what="the stream after reconnect")
+    assert ctl.moveL(_down(recv, 0.01), 0.25, 1.2)
+    wait_for(lambda: abs(recv.getActualTCPPose()[2] - fresh.control.world()["tcp_pose"][2]) < 1e-9, 1,
+             what="the reconnected stream to follow the arm")
+
+
+def test_drop_by_connection_index(fresh, recv):
+    import rtde_receive
+
+    other = rtde_receive.RTDEReceiveInterface(HOST)
+    try:
+        conns = sorted(c["index"] for c in fresh.control.connections() if c["kind"] == "receive")
+        assert len(conns) == 2
+        fresh.control.inject("drop_rtde", which=conns[-1])  # the newest: `other`
+        wait_for(lambda: not other.isConnected(), 3, what="the dropped client")
+        assert recv.isConnected()
+    finally:
+        other.disconnect()
+
+
+def test_control_link_drop_crashes_the_1_6_5_client_in_its_reconnect_loop(fresh):
+    """A drop of RTDEControlInterface's RTDE link, in a throwaway child process.
+
+    Observed with ur_rtde 1.6.5 against this mock (4 of 4 runs): the client prints "Could not
+    receive data from robot... End of file", then loops "Reconnecting... / Successfully
+    reconnected!" — each round reconnects dashboard, 30003 and 30004, kills the running
+    script (stopScript) and re-uploads it, then drops its own new link ~10 ms later — and within
+    about 0.5 s the process dies with SIGSEGV (exit -11). `isConnected()` stays True and
+    `isProgramRunning()` turns False while it loops. The mock keeps serving everyone else.
+    The robot agent must therefore run its control client in a process it can restart.
+    """
+    child = textwrap.dedent(f"""
+        import time, rtde_control
+        c = rtde_control.RTDEControlInterface("{HOST}")
+        print("ready", c.isProgramRunning(), flush=True)
+        t_end = time.monotonic() + 6.0
+        while time.monotonic() < t_end:
+            print("state", c.isConnected(), c.isProgramRunning(), flush=True)
+            time.sleep(0.1)
+        print("survived", c.isConnected(), c.isProgramRunning(), flush=True)
+        c.disconnect()
+    """)
+    p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, cwd=REPO)
+    try:
+        assert p.stdout.readline().strip() == "ready True"
+        t0 = fresh.control.world()["now_s"]
+        fresh.control.inject("drop_rtde", which="control")
+        try:
+            out, _ = p.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, _ = p.communicate()
+            pytest.fail(f"the control client neither crashed nor finished:\n{out[-2000:]}")
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    uploads = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "playing"]
+    assert "Reconnecting" in out
+    assert len(uploads) >= 2, "the client's reconnect loop re-uploads the script each round"
+    assert p.returncode == -signal.SIGSEGV, f"exit {p.returncode} (expected SIGSEGV); output:\n{out[-2000:]}"
+    assert "survived" not in out
+    # the mock is unharmed
+    import rtde_receive
+
+    r = rtde_receive.RTDEReceiveInterface(HOST)
+    try:
+        assert r.isConnected()
+    finally:
+        r.disconnect()
+
+
+def test_protective_stop_fails_moveL_then_unlock_and_move_again(fresh, recv, ctl, dash):
+    fresh.control.inject("pstop_at")
+    wait_for(recv.isProtectiveStopped, 2, what="protective stop in the receive stream")
+    assert recv.getSafetyMode() == 3  # PROTECTIVE_STOP
+    assert recv.getSafetyStatusBits() & (1 << 2)
+    assert dash.safetystatus() == "Safetystatus: PROTECTIVE_STOP"
+    t0 = time.monotonic()
+    assert not ctl.moveL(_down(recv), 0.25, 1.2)
+    assert time.monotonic() - t0 < 1.0
+    dash.unlockProtectiveStop()  # raises unless the reply is "Protective stop releasing"
+    wait_for(lambda: recv.getSafetyMode() == 1, 2, what="safety mode NORMAL")
+    assert not recv.isProtectiveStopped()
+    # the protective stop ended the program ([mock] pstop_stops_program): reupload, then it moves
+    if not ctl.isProgramRunning():
+        assert ctl.reuploadScript()
+        wait_for(ctl.isProgramRunning, 5, what="program running again")
+    target = _down(recv)
+    assert ctl.moveL(target, 0.25, 1.2)
+    wait_for(lambda: abs(recv.getActualTCPPose()[2] - target[2]) < 1e-4, 1, what="moved after unlock")
+
+
+def test_protective_stop_during_the_next_move(fresh, recv, ctl):
+    start = recv.getActualTCPPose()
+    target = _down(recv, 0.10)
+    fresh.control.inject("pstop_next_move", fraction=0.5)
+    assert not ctl.moveL(target, 0.25, 1.2)
+    wait_for(recv.isProtectiveStopped, 1, what="pstop in the stream")
+    z = fresh.control.world()["tcp_pose"][2]
+    assert target[2] + 0.01 < z < start[2] - 0.01  # stopped part-way
+    ev = fresh.control.events(types=["move_end", "protective_stop"])
+    assert ev[-2]["type"] == "move_end" and ev[-2]["result"] == "protective_stop"
+    assert ev[-1]["reason"] == "injected fault pstop_next_move"
+
+
+def test_leaving_the_safety_box_is_a_protective_stop(fresh, recv, ctl):
+    p = list(recv.getActualTCPPose())
+    p[2] = -0.3  # [mock] safety_min_m z = -0.10
+    assert not ctl.moveL(p, 0.5, 2.0)
+    wait_for(recv.isProtectiveStopped, 1, what="pstop")
+    ev = fresh.control.events(types=["protective_stop"])[-1]
+    assert ev["reason"].startswith("safety box")
+    assert fresh.control.world()["tcp_pose"][2] >= -0.10 - 1e-3
+
+
+def test_joint_limit_is_a_protective_stop(fresh, recv, ctl):
+    q = list(recv.getActualQ())
+    fresh.control.set_joints([*q[:2], 3.1, *q[3:]])  # elbow near its limit (pi)
+    q[2] = 3.3  # the client does not check joint limits: the mock stops the arm at the limit
+    assert not ctl.moveJ(q, 1.0, 2.0)
+    wait_for(recv.isProtectiveStopped, 1, what="pstop")
+    assert fresh.control.events(types=["protective_stop"])[-1]["reason"].startswith("joint limit")
+    assert recv.getActualQ()[2] <= np.pi
+
+
+def test_emergency_stop_and_recovery(fresh, recv, ctl, dash):
+    fresh.control.inject("estop")
+    wait_for(recv.isEmergencyStopped, 2, what="e-stop bit 7")
+    assert recv.getSafetyMode() == 7
+    assert recv.getRobotMode() == 3  # POWER_OFF
+    assert not ctl.moveL(_down(recv), 0.25, 1.2)
+    assert dash.robotmode() == "Robotmode: POWER_OFF"
+    fresh.control.release_estop()
+    dash.powerOn()
+    dash.brakeRelease()
+    wait_for(lambda: recv.getRobotMode() == 7 and not recv.isEmergencyStopped(), 2, what="running again")
+    assert ctl.reuploadScript()
+    wait_for(ctl.isProgramRunning, 5, what="program running")
+    assert ctl.moveL(_down(recv, 0.01), 0.25, 1.2)
+
+
+def test_slow_moves_take_longer(fresh, recv, ctl):
+    t0 = time.monotonic()
+    assert ctl.moveL(_down(recv, 0.03), 0.25, 1.2)
+    normal = time.monotonic() - t0
+    fresh.control.inject("slow_moves", factor=3)
+    t0 = time.monotonic()
+    assert ctl.moveL(_down(recv, 0.03), 0.25, 1.2)
+    slow = time.monotonic() - t0
+    assert slow > 2.5 * normal, (normal, slow)
+    assert recv.getSpeedScaling() == pytest.approx(1 / 3)
+    fresh.control.clear_faults()
+    wait_for(lambda: recv.getSpeedScaling() == 1.0, 1, what="speed scaling back to 1")
+
+
+def test_stall_of_the_receive_stream(fresh, recv, ctl):
+    fresh.control.inject("stall", which="receive", duration_s=3.0)
+    wait_for(lambda: not recv.isConnected(), 5, what="the receive interface to time out (2.5 s)")
+    assert ctl.isProgramRunning()  # the control link was not stalled
+    wait_for(lambda: fresh.control.world()["now_s"] > 0 and recv.reconnect(), 5, interval_s=0.5,
+             what="reconnect after the stall")
+    assert recv.isConnected()
+
+
+def test_program_stop_fault(fresh, recv, ctl):
+    fresh.control.inject("program_stop")
+    wait_for(lambda: not ctl.isProgramRunning(), 2, what="program stopped")
+    assert not ctl.moveL(_down(recv), 0.25, 1.2)
+
+
+def test_timed_fault_fires_later(fresh, recv):
+    fresh.control.inject("pstop_at", in_s=0.3)
+    t0 = time.monotonic()
+    assert not recv.isProtectiveStopped()
+    wait_for(recv.isProtectiveStopped, 2, what="timed pstop")
+    assert time.monotonic() - t0 > 0.25
+
+
+def test_unlock_too_early_is_refused_when_configured(tmp_path):
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text("[mock]\npstop_unlock_delay_s = 5.0\n")
+    import dashboard_client
+
+    with MockUR("127.0.0.34", config_path=cfg) as m:
+        m.control.inject("pstop_at")
+        d = dashboard_client.DashboardClient("127.0.0.34")
+        d.connect()
+        try:
+            with pytest.raises(RuntimeError, match="Cannot unlock protective stop until 5s"):
+                d.unlockProtectiveStop()
+        finally:
+            d.disconnect()
+
+
+def test_faults_flag_at_startup():
+    import rtde_control
+    import rtde_receive
+
+    with MockUR("127.0.0.34", faults="pstop_next_move:fraction=0.2;slow_moves:factor=1.5") as m:
+        assert set(m.control.world()["faults"]) == {"pstop_next_move"}
+        assert m.control.world()["slow_factor"] == 1.5
+        r = rtde_receive.RTDEReceiveInterface("127.0.0.34")
+        c = rtde_control.RTDEControlInterface("127.0.0.34")
+        try:
+            assert not c.moveL(_down(r), 0.25, 1.2)
+            wait_for(r.isProtectiveStopped, 1, what="pstop from the --faults flag")
+        finally:
+            c.disconnect()
+            r.disconnect()
+
+
+def test_bad_faults_flag_is_one_line_exit_2():
+    p = subprocess.run([*pickcell_cmd(), "mock-ur", "--host", "127.0.0.34", "--faults", "no_such_fault"],
+                       cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2
+    assert "unknown fault 'no_such_fault'" in p.stderr
+    assert "Traceback" not in p.stderr
+    p = subprocess.run([*pickcell_cmd(), "mock-ur", "--host", "10.0.0.1"], cwd=REPO, capture_output=True,
+                       text=True, timeout=30)
+    assert p.returncode == 2 and "loopback" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_second_mock_on_the_same_address_fails_clearly(mock):
+    from schemas.errors import ArmError
+
+    with pytest.raises(ArmError, match="another mock-ur"):
+        MockUR(HOST).start()
