@@ -85,7 +85,11 @@ def identity_cn(role: str, cell_id: str) -> str:
 
 
 def _publish(keys: list[str]) -> list[Grant]:
-    return [("publish", ["put", "delete"], ["ingress"], keys)]
+    # The egress declare_subscriber is not optional: a client's declared Publisher filters on the
+    # subscribers the router tells it about (write-side filtering). Without it, the first sample
+    # goes out and every later one is silently dropped by the publisher itself (zenoh 1.10.2).
+    return [("publish", ["put", "delete"], ["ingress"], keys),
+            ("publish-matching", ["declare_subscriber"], ["egress"], keys)]
 
 
 def _serve(keys: list[str]) -> list[Grant]:  # declare a queryable, get its queries, reply
@@ -99,7 +103,9 @@ def _subscribe(keys: list[str]) -> list[Grant]:  # declare a subscriber, receive
 
 
 def _ask(keys: list[str]) -> list[Grant]:  # send a query, receive the replies
-    return [("ask", ["query"], ["ingress"], keys), ("ask-reply", ["reply"], ["egress"], keys)]
+    # egress declare_queryable: a declared Querier filters on the queryables it is told about
+    return [("ask", ["query"], ["ingress"], keys), ("ask-reply", ["reply"], ["egress"], keys),
+            ("ask-matching", ["declare_queryable"], ["egress"], keys)]
 
 
 def _token(keys: list[str]) -> list[Grant]:
