@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import faulthandler
 import json
 import logging
 import signal
@@ -275,8 +276,10 @@ class MockServer:
                 conn, addr = lsock.accept()
             except OSError:
                 return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._thread(lambda conn=conn, addr=addr: self._guard(handler, conn, addr), f"conn-{addr[1]}")
+            with contextlib.suppress(OSError):  # the peer may already be gone
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            threading.Thread(target=self._guard, args=(handler, conn, addr), name=f"conn-{addr[1]}",
+                             daemon=True).start()
 
     def _guard(self, handler: Any, conn: socket.socket, addr: Any) -> None:
         try:
@@ -568,6 +571,7 @@ def run_mock_ur(host: str, config_path: Path | str | None, faults: str | None, c
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` dumps every thread's stack to stderr
     try:
         while not server.stop_event.wait(0.5):
             pass
