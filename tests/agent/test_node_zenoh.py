@@ -144,8 +144,10 @@ def test_bad_source_spec_is_a_one_line_error():
     proc = subprocess.run([*pickcell_cmd(), "vision", "--config", str(EXAMPLE_CONFIG), "--source", "usb:0"],
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines() == [
-        "pickcell: error: bad source 'usb:0': use synthetic | device:N | file:PATH | stream:URL | folder:PATH"]
+    from agent.camera.factory import SPEC_HELP
+
+    assert proc.stderr.strip().splitlines() == [f"pickcell: error: bad source 'usb:0': use {SPEC_HELP}"]
+    assert "device:N" in SPEC_HELP and "mock:HOST" in SPEC_HELP
 
 
 @pytest.mark.parametrize("source", ["file:/nonexistent.mp4", "device:99"])
