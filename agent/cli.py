@@ -334,6 +334,20 @@ def bench_robot(
     raise typer.Exit(run_bench_robot(deliveries, config, json_out=json_out))
 
 
+@bench_app.command("mock-ur")
+def bench_mock_ur(
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Measurement time.")] = 10.0,
+    host: Annotated[str, typer.Option(help="Loopback address for the benchmark's mock.")] = "127.0.0.250",
+    clients: Annotated[int, typer.Option(help="RTDE clients, each in its own process.")] = 3,
+    rate_hz: Annotated[float, typer.Option("--rate-hz", help="Requested stream frequency.")] = 500.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """Mock UR RTDE stream to N clients: inter-arrival jitter p99 and the mock's CPU, vs an idle sleep loop."""
+    from robot.mock_ur.bench import run_bench_mock_ur
+
+    raise typer.Exit(run_bench_mock_ur(duration_s, host, clients, rate_hz, json_out=json_out))
+
+
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:
