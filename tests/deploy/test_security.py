@@ -195,3 +195,21 @@ def test_zenoh_tls_table_of_the_cell_config_works_end_to_end(cell_router, certs,
         frames = Inbox()
         robot.subscribe(keys.detections_key(CELL), DetectionFrame, frames)
         publish_until_received(vision, keys.detections_key(CELL), frame, frames, "seq", "detections via [zenoh.tls]")
+
+
+def test_an_identity_of_another_cell_gets_no_rights(cell_router, certs):
+    """robot.cell-2 (same CA, so the TLS handshake succeeds) has no policy on cell-1's router.
+    Weaker ordering than the tests above: the forged job and the allowed one come on different
+    links, so this can only pass wrongly in a rare race, never fail wrongly."""
+    d = certs["cell1"]
+    with client(cell_router, certs["cell2"], "robot") as stranger, client(cell_router, d, "amr") as amr, \
+            client(cell_router, d, "robot") as robot:
+        assert [link.auth_identifier for link in stranger.session.info.links()] == [f"router.{CELL}"]
+        jobs = Inbox()
+        amr.subscribe(keys.jobs_wildcard(CELL), JobStatus, jobs)
+        publish_until_received(robot, keys.job_key(CELL, "sync"), lambda n: job("sync"), jobs, "job_id", "job sync")
+        stranger.session.put(keys.job_key(CELL, "forged"), job("forged").model_dump_json(),
+                             congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH)
+        robot.publish(keys.job_key(CELL, "after"), job("after"), reliable=True)
+        wait_for(lambda: "after" in jobs.ids("job_id"), 10, what="the allowed job after the forged one")
+        assert "forged" not in jobs.ids("job_id")

@@ -1,0 +1,129 @@
+"""The committed deploy files: router configs load in zenoh and match the renderer, systemd units
+parse, the renderer refuses unencrypted endpoints."""
+
+from __future__ import annotations
+
+import configparser
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from agent.router import cell_router_config, plant_router_config, render_json5
+from schemas.errors import ConfigError
+from tests.conftest import REPO, pickcell_cmd
+
+DEPLOY = REPO / "deploy"
+UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
+EXAMPLES = {  # file -> the `pickcell deploy` arguments of deploy/render-examples.sh
+    "router.cell-1.json5": ["router-config", "--cell", "cell-1", "--certs", "/etc/pickcell/tls",
+                            "--listen", "tls/0.0.0.0:7447"],
+    "topology/cell-1.json5": ["router-config", "--cell", "cell-1", "--certs", "/etc/pickcell/tls",
+                              "--listen", "tls/0.0.0.0:7447", "--connect", "tls/plant-router:7447"],
+    "topology/cell-2.json5": ["router-config", "--cell", "cell-2", "--certs", "/etc/pickcell/tls",
+                              "--listen", "tls/0.0.0.0:7447", "--connect", "tls/plant-router:7447"],
+    "topology/plant.json5": ["plant-config", "--cell", "cell-1", "--cell", "cell-2", "--certs",
+                             "/etc/pickcell/tls", "--listen", "tls/0.0.0.0:7447"],
+}
+
+
+def run_pickcell(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*pickcell_cmd(), *args], cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_example_configs_load_in_zenoh_and_match_the_renderer(name):
+    import zenoh
+
+    path = DEPLOY / name
+    conf = zenoh.Config.from_file(str(path))
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert all(e.startswith("tls/") for e in json.loads(conf.get_json("listen/endpoints")))
+    res = run_pickcell("deploy", *EXAMPLES[name])
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == path.read_text(), f"{name} is stale: run deploy/render-examples.sh"
+
+
+def test_acl_subjects_are_the_certificate_cns():
+    conf = cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"])
+    cns = {cn for s in conf["access_control"]["subjects"] for cn in s["cert_common_names"]}
+    assert cns == {"vision.cell-7", "robot.cell-7", "amr.cell-7", "monitor.cell-7"}
+    keys = {k for r in conf["access_control"]["rules"] for k in r["key_exprs"]}
+    assert all(k.startswith("pickcell/cell-7/") for k in keys)
+    vision_puts = [r for r in conf["access_control"]["rules"]
+                   if r["id"].startswith("vision.") and "put" in r["messages"] and r["flows"] == ["ingress"]]
+    assert [r["key_exprs"] for r in vision_puts] == [["pickcell/cell-7/vision/**"]]
+
+
+def test_plant_config_scopes_each_cell_router_to_its_cell():
+    conf = plant_router_config(["a", "b"], Path("/c"), ["tls/127.0.0.1:1"])
+    acl = conf["access_control"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    for pol in acl["policies"]:
+        (subject,) = pol["subjects"]
+        cell = subject.split(".", 1)[1]
+        if subject.startswith(("router.", "amr.")):
+            assert all(k.startswith(f"pickcell/{cell}/") for rid in pol["rules"] for k in rules[rid]["key_exprs"])
+    crossing = {k for r in acl["rules"] for k in r["key_exprs"]}
+    assert not any("/vision/" in k for k in crossing), "vision/** must stay inside the cell"
+
+
+@pytest.mark.parametrize("args,match", [
+    (["router-config", "--cell", "c", "--certs", "/x", "--listen", "tcp/0.0.0.0:7447"], "not encrypted"),
+    (["router-config", "--cell", "c", "--certs", "/x", "--connect", "tcp/plant:7447"], "not encrypted"),
+    (["router-config", "--cell", "bad/cell", "--certs", "/x"], "invalid cell id"),
+])
+def test_renderer_refuses_bad_input_with_one_line(args, match):
+    res = run_pickcell("deploy", *args)
+    assert res.returncode == 2
+    assert match in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(ConfigError):
+        cell_router_config("c", Path("/x"), ["tcp/0.0.0.0:7447"])
+
+
+def test_router_with_a_broken_config_file_fails_with_one_line(tmp_path):
+    bad = tmp_path / "router.json5"
+    bad.write_text(render_json5({"mode": "router", "transport": {"link": {"tls": {"server_certificate": "x"}}}}, "x"))
+    res = run_pickcell("router", "--zenoh-config", str(bad))
+    assert res.returncode == 2
+    assert "invalid zenoh config" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_systemd_units_parse():
+    assert {u.name for u in UNITS} == {"pickcell-router.service", "pickcell-vision.service", "pickcell-robot.service"}
+    for unit in UNITS:
+        cp = configparser.ConfigParser(strict=True, interpolation=None)
+        cp.optionxform = str  # systemd keys are case-sensitive
+        cp.read_string(unit.read_text())
+        svc = cp["Service"]
+        assert svc["User"] == "pickcell" and svc["Restart"] == "on-failure"
+        exec_start = svc["ExecStart"].split()
+        command = unit.stem.removeprefix("pickcell-")
+        assert exec_start[:2] == ["/opt/pickcell/.venv/bin/pickcell", command]
+        if command == "router":
+            assert exec_start[2:] == ["--zenoh-config", "/etc/pickcell/router.json5"]
+        else:  # agents: mutual TLS with their own identity
+            i = exec_start.index("--tls")
+            assert exec_start[i + 1] == "/etc/pickcell/tls"
+            assert exec_start[exec_start.index("--identity") + 1] == command
+        assert cp["Install"]["WantedBy"] == "multi-user.target"
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_systemd_analyze_verify_is_clean(tmp_path):
+    """systemd-analyze checks that ExecStart exists, so point it at this venv's pickcell."""
+    exe = Path(pickcell_cmd()[0]).parent / "pickcell"
+    if not exe.exists():
+        pytest.skip(f"{exe} not installed")
+    copies = []
+    for unit in UNITS:
+        p = tmp_path / unit.name
+        p.write_text(unit.read_text().replace("/opt/pickcell/.venv/bin/pickcell", str(exe)))
+        copies.append(str(p))
+    res = subprocess.run(["systemd-analyze", "verify", *copies], capture_output=True, text=True, timeout=60)
+    ours = [line for line in (res.stdout + res.stderr).splitlines() if str(tmp_path) in line]
+    assert res.returncode == 0 and ours == [], res.stdout + res.stderr
