@@ -280,7 +280,7 @@ def sim(
 def mock_ur(
     host: Annotated[str, typer.Option(help="Address to serve on (127.0.0.x).")] = "127.0.0.1",
     config: ConfigOpt = None,
-    faults: Annotated[str | None, typer.Option(help="Fault spec, e.g. 'pstop_next_move'.")] = None,
+    faults: Annotated[str | None, typer.Option(help="Faults, ';'-separated name[:key=value,...], e.g. 'pstop_next_move;slow_moves:factor=3'.")] = None,
     control_port: Annotated[int, typer.Option(help="Port of the mock's own control API (world, faults).")] = 30100,
 ) -> None:
     """Serve a mock UR e-Series controller (dashboard, script ports, RTDE) until SIGINT/SIGTERM."""
