@@ -88,11 +88,14 @@ def vision(
     connect: ConnectOpt = None,
     preview_dir: Annotated[Path | None, typer.Option("--preview-dir", help="Save annotated previews here.")] = None,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
 ) -> None:
     """Run the vision agent: publish DetectionFrames on pickcell/{cell_id}/vision/detections."""
     from agent.node import run_vision
 
-    run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames)
+    run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames,
+               tls_dir=tls, identity=identity)
 
 
 @app.command()

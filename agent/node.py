@@ -310,14 +310,15 @@ class VisionAgent:
 
 def run_vision(config_path: Path | None, *, source: str | None, connect: list[str],
                preview_dir: Path | None, max_frames: int | None,
-               stop: threading.Event | None = None) -> AgentStats:
+               stop: threading.Event | None = None, tls_dir: Path | None = None,
+               identity: str | None = None) -> AgentStats:
     """`pickcell vision`: run the agent as a client of a Zenoh router until SIGINT/SIGTERM
     (or `stop`, or `max_frames`). `--connect` overrides `[zenoh] connect`.
 
     Raises `ConfigError` for a bad config, `CameraError` for a bad source spec (a source that
     merely does not open is retried, not an error), `BusError` when no router answers."""
     from agent.camera.factory import open_source, parse_spec
-    from schemas.bus import ZenohBus
+    from schemas.tls import open_bus
 
     cfg = load_config(config_path)
     spec = source or cfg.vision.source
@@ -337,7 +338,7 @@ def run_vision(config_path: Path | None, *, source: str | None, connect: list[st
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
 
-    with ZenohBus.from_config(cfg.zenoh, connect) as bus:
+    with open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:
         agent = VisionAgent(cfg, lambda: open_source(spec, cfg), bus, preview_dir=preview_dir)
         failure: list[BaseException] = []
 

@@ -1,0 +1,40 @@
+"""The agents themselves (`pickcell vision`, `pickcell robot`) on the deploy router: mutual TLS +
+ACL, identities from `--tls DIR --identity NAME`."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from schemas import keys
+from schemas.vision import DetectionFrame
+from tests.conftest import EXAMPLE_CONFIG, REPO, pickcell_cmd, stop_process, wait_for
+from tests.deploy.conftest import CELL
+from tests.deploy.test_security import Inbox, client
+
+pytestmark = pytest.mark.integration
+
+
+def test_vision_agent_publishes_through_the_tls_router(cell_router, certs):
+    d = certs["cell1"]
+    proc = subprocess.Popen([*pickcell_cmd(), "vision", "--config", str(EXAMPLE_CONFIG), "--source", "synthetic",
+                             "--connect", cell_router, "--tls", str(d), "--identity", "vision"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with client(cell_router, d, "robot") as robot:
+            frames = Inbox()
+            robot.subscribe(keys.detections_key(CELL), DetectionFrame, frames)
+            wait_for(lambda: len(frames.ids("seq")) >= 5 or proc.poll() is not None, 30, what="frames over TLS")
+            assert proc.poll() is None, proc.stderr.read().decode()[-1500:]
+            seqs = frames.ids("seq")
+            assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+            assert any(f.detections for f in frames.items)
+    finally:
+        stop_process(proc)
+
+
+def test_agent_with_tls_but_no_identity_is_a_one_line_error(certs):
+    r = subprocess.run([*pickcell_cmd(), "vision", "--config", str(EXAMPLE_CONFIG), "--tls", str(certs["cell1"]),
+                        "--connect", "tls/127.0.0.1:1"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "identity" in r.stderr
