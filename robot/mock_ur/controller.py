@@ -432,16 +432,24 @@ class Controller:
         if first.startswith("def rtde_control():"):
             self._start_control_script(text)
             return
+        handled = self._script_io(text)
         m = re.match(r"def\s+(\w+)\s*\(\s*\)\s*:", first)
         if m is not None:
-            # sendCustomScriptFunction: runs, writes 1 then 2 to the ready register, ends
-            self.emit("program", state="custom", name=m.group(1), port=port)
+            # a program replaces the running one; sendCustomScriptFunction's: runs, writes 1
+            # then 2 to the ready register, ends
+            self.emit("program", state="custom", name=m.group(1), port=port, io_lines=handled)
             if self._can_play():
                 self._set_runtime(PLAYING)
                 self._set_out_int(self.reg_off, 1)
                 self.custom_pending = time.monotonic() + 0.01
             return
-        handled = False
+        self.emit("script", port=port, handled=bool(handled), text=text[:200])
+        if not handled:
+            log.info("script on port %d not modelled (ignored): %r", port, text[:80])
+
+    def _script_io(self, text: str) -> int:
+        """Apply the set_*digital_out(n, b) lines of a script (the only statements modelled)."""
+        handled = 0
         for line in text.splitlines():
             mm = _SETDO_RE.match(line)
             if mm is not None:
@@ -449,10 +457,8 @@ class Controller:
                 bit = n + {"standard_": 0, "configurable_": 8, "tool_": 16}[kind]
                 if bit < 18:
                     self.do_bits = self.do_bits | (1 << bit) if val else self.do_bits & ~(1 << bit)
-                    handled = True
-        self.emit("script", port=port, handled=handled, text=text[:200])
-        if not handled:
-            log.info("script on port %d not modelled (ignored): %r", port, text[:80])
+                    handled += 1
+        return handled
 
     def _can_play(self) -> bool:
         if self.robot_mode != RUNNING or self.safety_mode != NORMAL:

@@ -415,3 +415,14 @@ def test_move_time_follows_the_trapezoid(fresh, recv, ctl):
     assert expect == pytest.approx(1.7)
     assert expect <= took < expect + 0.4, took
     assert math.isclose(recv.getActualTCPPose()[0], target[0], abs_tol=1e-4)
+
+
+def test_primary_and_secondary_ports_accept_script_lines(fresh, recv):
+    import socket
+
+    with socket.create_connection((HOST, 30002), timeout=2) as s:
+        s.sendall(b"set_standard_digital_out(2, True)\n")
+    wait_for(lambda: recv.getDigitalOutState(2), 2, what="DO 2 set from a script line on 30002")
+    with socket.create_connection((HOST, 30001), timeout=2) as s:
+        s.sendall(b"def prog():\n  set_standard_digital_out(2, False)\nend\n")
+    wait_for(lambda: not recv.getDigitalOutState(2), 2, what="DO 2 cleared by a program on 30001")

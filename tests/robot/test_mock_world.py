@@ -19,8 +19,11 @@ TCP_OFFSET = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0]
 
 
 @pytest.fixture(scope="module")
-def mock():
-    with MockUR(HOST) as m:
+def mock(tmp_path_factory):
+    # motion 4x faster than real time: these tests are about the world, not the timing
+    cfg = tmp_path_factory.mktemp("mockcfg") / "cell.toml"
+    cfg.write_text("[mock]\nspeed_scale = 4.0\n")
+    with MockUR(HOST, config_path=cfg) as m:
         yield m
 
 
