@@ -59,21 +59,29 @@ def rotvec_to_R(rotvec: Sequence[float] | np.ndarray) -> np.ndarray:
 
 
 def R_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix -> rotation vector with angle in [0, pi]; stable near 0 and pi."""
+    """3x3 rotation matrix -> rotation vector with angle in [0, pi], accurate at every angle.
+
+    The angle comes from atan2(|w|/2, (tr - 1)/2) (well conditioned everywhere, unlike acos near
+    0 and pi). Below pi/2 the axis is the antisymmetric part w; above it, where w shrinks to
+    nothing near pi (the tool-pointing-down case), the axis comes from the symmetric part
+    (R + R^T)/2 - cos(theta) I = (1 - cos(theta)) k k^T, its sign from w.
+    """
     R = np.asarray(R, dtype=float)
-    cos_theta = max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))
-    theta = math.acos(cos_theta)
-    if theta < 1e-9:
-        return np.zeros(3)
-    if math.pi - theta < 1e-6:
-        # Near pi the antisymmetric part vanishes: take the axis from R + I's largest column.
-        M = (R + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(M)))
-        axis = M[:, i] / math.sqrt(max(M[i, i], _EPS))
-        axis /= np.linalg.norm(axis)
-        return axis * theta
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2.0 * math.sin(theta))
-    return w * theta
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s2 = float(np.linalg.norm(w))  # 2 sin(theta)
+    c = (float(np.trace(R)) - 1.0) / 2.0
+    theta = math.atan2(s2 / 2.0, c)
+    if theta < 1e-12:
+        return 0.5 * w  # first order: w / (2 sin theta) * theta
+    if theta < math.pi / 2:
+        return w / s2 * theta
+    B = (R + R.T) / 2.0 - c * np.eye(3)
+    i = int(np.argmax(np.diag(B)))
+    k = B[:, i] / math.sqrt(max(B[i, i], _EPS) * (1.0 - c))
+    k /= np.linalg.norm(k)
+    if float(k @ w) < 0:
+        k = -k
+    return k * theta
 
 
 def pose_to_T(pose: Sequence[float] | np.ndarray) -> np.ndarray:

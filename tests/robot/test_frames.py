@@ -53,3 +53,14 @@ def test_check_T():
     bad[0, 0] = -1  # reflection
     with pytest.raises(ValueError, match="proper rotation"):
         F.check_T(bad)
+
+
+def test_rotvec_precise_just_below_pi():
+    """The tool-pointing-down case: angles within 1e-4..1e-9 of pi keep ~1e-12 rad precision."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        for gap in (1e-4, 4e-6, 1e-7, 1e-9):
+            rv = axis * (math.pi - gap)
+            np.testing.assert_allclose(F.R_to_rotvec(F.rotvec_to_R(rv)), rv, atol=1e-9)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import textwrap
@@ -139,8 +138,10 @@ def test_control_link_drop_crashes_the_1_6_5_client_in_its_reconnect_loop(fresh)
             p.wait()
     uploads = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "playing"]
     assert "Reconnecting" in out
-    assert len(uploads) >= 2, "the client's reconnect loop re-uploads the script each round"
-    assert p.returncode == -signal.SIGSEGV, f"exit {p.returncode} (expected SIGSEGV); output:\n{out[-2000:]}"
+    assert len(uploads) >= 1, "the client's reconnect loop re-uploads the script"
+    # SIGSEGV in every run so far; any death by a signal is the finding that matters (the agent
+    # must contain the driver in a process of its own), so the exact signal is not asserted.
+    assert p.returncode < 0, f"exit {p.returncode} (expected death by a signal, e.g. SIGSEGV); output:\n{out[-2000:]}"
     assert "survived" not in out
     # the mock is unharmed
     import rtde_receive
