@@ -91,6 +91,10 @@ class MockControl:
         self.call("place_part", part_id=part_id, label=label, pose=[float(x) for x in pose],
                   size_m=[width_m, width_m if depth_m is None else depth_m, thickness_m], location=location)
 
+    def set_camera(self, connected: bool) -> None:
+        """Plug or unplug the simulated camera that renders this world (`mock:` frame source)."""
+        self.call("set_camera", connected=connected)
+
     def remove_part(self, part_id: str) -> None:
         self.call("remove_part", part_id=part_id)
 

@@ -78,6 +78,9 @@ class Controller:
         self.reset_robot()
         self.faults: list[Fault] = []
         self.timed: list[tuple[float, Fault]] = []
+        # The simulated cell camera (rendered from this world by `pickcell vision --source mock:`)
+        # can be "unplugged" through the control API; the controller itself ignores it.
+        self.camera_connected = True
         for f in faults or []:
             self.inject(f)
 
@@ -866,6 +869,7 @@ class Controller:
         st = self.world.state()
         st.update({
             "now_s": time.monotonic(),
+            "camera_connected": self.camera_connected,
             "tcp_pose": list(self.tcp_pose),
             "flange_pose": F.T_to_pose(K.fk(self.q)),
             "q": self.q.tolist(),

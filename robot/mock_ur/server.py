@@ -509,6 +509,10 @@ class MockServer:
                 ctl.world.place_part(str(args["part_id"]), str(args.get("label", "")), pose,
                                      tuple(float(s) for s in size), str(args.get("location", "table")))
                 return None
+            if op == "set_camera":
+                ctl.camera_connected = bool(args["connected"])
+                ctl.emit("camera", connected=ctl.camera_connected)
+                return None
             if op == "remove_part":
                 ctl.world.remove_part(str(args["part_id"]))
                 return None
