@@ -38,7 +38,7 @@ from schemas.vision import Detection, DetectionFrame, PixelBox
 
 log = logging.getLogger(__name__)
 
-BENCH_HOST = "127.0.0.5"
+BENCH_HOST = "127.0.43.1"
 TARGET_P99_S = 0.050
 
 

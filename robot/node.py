@@ -646,6 +646,9 @@ class RobotAgent:
             raise JobStopped()
         log.info("protective stop cleared")
         self._restore_control()
+        if not self._safe_retreat():  # at once, so the arm is clear before anything else happens
+            log.error("no safe retreat after the reset: the next job retries it first")
+            self._needs_retreat = True
 
     def _restore_control(self) -> None:
         try:
