@@ -315,7 +315,7 @@ def test_kill_agent_mid_job_and_restart(tmp_path, router_endpoint, cell, mock_ur
     mock.control.place_part("p1", "red-puck", [*PART_TOP_BASE, 0, 0, 0], width_m=0.04, thickness_m=0.02)
     cmd = [*pickcell_cmd(), "robot", "--config", cfg_path, "--connect", router_endpoint]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    log1 = open(tmp_path / "agent1.log", "wb")
+    log1 = open(tmp_path / "agent1.log", "wb")  # noqa: SIM115 - closed in finally
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log1, env=env)
     try:
         cell.detection = camera_detection(cfg)
