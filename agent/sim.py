@@ -253,14 +253,30 @@ class Simulation:
                                            on_status=lambda st, c=cell.cell_id: self.progress.status(c, st))
 
     def _calibrate(self, cell: Cell) -> None:
-        r = subprocess.run([*_cli(), "calibrate", "handeye", "--config", str(cell.config_path), "--connect",
-                            self.endpoints[0]], cwd=REPO, capture_output=True, text=True, timeout=600)
+        """Hand the gripper a calibration target (a part of the delivered kind, its top face at the
+        TCP) and run `pickcell calibrate handeye` on this cell: the arm shows it to the camera at a
+        grid of poses, and the fitted `T_base_camera` is written into the cell's config."""
+        from robot import frames as F
+
+        tcp = F.pose_to_T(cell.mock.control.world()["tcp_pose"])
+        yaw = math.atan2(tcp[1, 0], tcp[0, 0])
+        target_id = f"calibration-target-{cell.cell_id}"
+        cell.mock.control.place_part(target_id, self.label, [*tcp[:3, 3], 0.0, 0.0, yaw], width_m=self.spec.width_m,
+                                     depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m,
+                                     location="gripper")
+        try:
+            r = subprocess.run([*_cli(), "calibrate", "handeye", "--config", str(cell.config_path), "--connect",
+                                self.endpoints[0]], cwd=REPO, capture_output=True, text=True, timeout=600)
+        finally:
+            with contextlib.suppress(PickcellError):
+                cell.mock.control.remove_part(target_id)
         (cell.config_path.parent / "calibrate.log").write_text(r.stdout + r.stderr)
         if r.returncode != 0:
-            raise PickcellError(f"hand-eye calibration of {cell.cell_id} failed: {r.stderr.strip()[-400:]}")
+            raise PickcellError(f"hand-eye calibration of {cell.cell_id} failed: "
+                                f"{(r.stdout + r.stderr).strip()[-600:]}")
         cell.cfg = parse_config(tomllib.loads(cell.config_path.read_text()), str(cell.config_path))
-        print(f"{cell.cell_id}: hand-eye calibrated: {r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ''}",
-              file=sys.stderr, flush=True)
+        last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
+        print(f"{cell.cell_id}: hand-eye calibration: {last}", file=sys.stderr, flush=True)
 
     def stop(self) -> None:
         # Robot agents first: their RTDE control clients must disconnect before the mocks go

@@ -2,7 +2,8 @@
 
 The simulation's world lives in `pickcell mock-ur` (parts with their true poses, the gripper, the
 mill). This source reads it over the mock's control API and renders the parts lying on the table
-(not those in the gripper — the arm would hide them — nor those inside the mill) through the
+and a part held still in the gripper (not one carried by a moving arm, nor those inside the
+mill) through the
 camera's *true* pose (`synthetic.T_table_camera`; in the simulated cell the table frame is the
 robot base frame). The noise-free image is rendered again only when the visible scene changes;
 each frame gets fresh sensor noise from a pre-drawn bank (saturating uint8 add/subtract, < 1 ms).
@@ -47,11 +48,20 @@ def parse_mock_spec(spec: str) -> tuple[str, int]:
         raise CameraError(f"bad source {spec!r}: port must be an integer") from None
 
 
+def arm_still(world: dict[str, Any], tol_radps: float = 1e-3) -> bool:
+    return max((abs(v) for v in world.get("qd") or [0.0]), default=0.0) < tol_radps
+
+
 def scene_from_world(cfg: CellConfig, world: dict[str, Any]) -> list[SceneObject]:
-    """The parts lying on the table, as SceneObjects (footprint centre, yaw, lift)."""
+    """The parts the camera sees, as SceneObjects (footprint centre, yaw, lift): those on the
+    table, and the one in the gripper while the arm stands still (a calibration target held up to
+    the camera). A part carried by a moving arm is not rendered: the camera does not need it, and
+    re-rendering a moving part every frame would cost the simulation a core."""
     scene = []
+    still = arm_still(world)
     for part in world.get("parts", []):
-        if part.get("location") != "table":
+        loc = part.get("location")
+        if loc != "table" and not (loc == "gripper" and still):
             continue
         try:
             spec = cfg.object(part["label"])

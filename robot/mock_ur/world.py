@@ -87,11 +87,20 @@ class World:
 
     def place_part(self, part_id: str, label: str, pose: list[float], size_m: tuple[float, float, float],
                    location: str = "table") -> None:
-        if location not in ("table", "vise"):
-            raise ValueError(f"location must be table or vise, got {location!r}")
+        if location not in ("table", "vise", "gripper"):
+            raise ValueError(f"location must be table, vise or gripper, got {location!r}")
         if part_id in self.parts and self.parts[part_id].location == "gripper":
             raise ValueError(f"part {part_id!r} is held by the gripper")
-        self.parts[part_id] = Part(part_id, label, F.pose_to_T(pose), size_m, location)
+        part = Part(part_id, label, F.pose_to_T(pose), size_m, location)
+        if location == "gripper":
+            # Handed to the gripper (a calibration target, an operator's test part): held at this
+            # base-frame pose relative to the TCP as it is now, the gripper closed on it.
+            if self.held_id is not None:
+                raise ValueError(f"the gripper already holds {self.held_id!r}")
+            part.T_tcp_part = F.inv(self.T_base_tcp) @ part.T_base_part
+            self.held_id = part_id
+            self.gripper_state = "closed"
+        self.parts[part_id] = part
         self.emit("part", action="placed", part_id=part_id, label=label, pose=list(map(float, pose)),
                   location=location)
 
