@@ -341,6 +341,16 @@ class RobotAgent:
         he = self.cfg.handeye
         if not self._wait_arm(self.cfg.robot.reconnect_timeout_s):
             raise JobRejected(f"arm not ready: controller unreachable for {self.cfg.robot.reconnect_timeout_s:.0f} s")
+        try:
+            st = self.arm.state()
+        except ArmError as e:
+            raise JobRejected(f"arm not ready: {e}") from None
+        if st.connected and not st.program_running and not (st.protective_stopped or st.emergency_stopped):
+            # The program ended while idle (watchdog, a stop on the pendant): restore it, and since
+            # the arm may have stopped anywhere, start from a slow retreat.
+            log.warning("control program not running: re-uploading it before the job")
+            self._restore_control()
+            self._needs_retreat = True
         if self._needs_retreat and not self._safe_retreat():
             raise JobRejected("arm needs attention: no safe retreat from its actual pose")
         self._check_mill_poses()

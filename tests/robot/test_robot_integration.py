@@ -350,3 +350,30 @@ def test_kill_agent_mid_job_and_restart(tmp_path, router_endpoint, cell, mock_ur
     finally:
         stop_process(proc)
         log1.close()
+
+
+def test_watchdog_stops_the_program_when_the_agent_hangs(tmp_path, router_endpoint, cell, mock_ur_factory):
+    """SIGSTOP the agent (socket open, nothing kicks): the controller's watchdog ends the program;
+    after SIGCONT the agent restores control and the next job loads."""
+    host = "127.0.42.7"
+    cfg_path, cfg = write_config(tmp_path, host)
+    mock = mock_ur_factory(host, config_path=cfg_path, control_port=free_port(host))
+    mock.control.place_part("p1", "red-puck", [*PART_TOP_BASE, 0, 0, 0], width_m=0.04, thickness_m=0.02)
+    cmd = [*pickcell_cmd(), "robot", "--config", cfg_path, "--connect", router_endpoint]
+    log1 = open(tmp_path / "agent.log", "wb")  # noqa: SIM115 - closed in finally
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log1, env={**os.environ})
+    try:
+        wait_for(lambda: mock.control.events(types=["watchdog_set"]), 30, what="watchdog set by the agent")
+        t0 = mono()
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            wait_for(lambda: mock.control.events(since=t0, types=["watchdog"]), 5, what="the watchdog to fire")
+        finally:
+            proc.send_signal(signal.SIGCONT)
+        cell.detection = camera_detection(cfg)
+        wait_for(lambda: cell.deliver("d1") and cell.states("d1"), 20, interval_s=0.5, what="d1 acknowledged")
+        st = cell.wait_terminal("d1", 40)
+        assert st.state.value == "loaded", st
+    finally:
+        stop_process(proc)
+        log1.close()
