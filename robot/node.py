@@ -78,7 +78,9 @@ class RobotAgent:
         self.dry_run = dry_run
         self.cell_id = cfg.cell.id
         self.counters: collections.Counter[str] = collections.Counter()
-        self.first_motion_ns: dict[str, int] = {}  # delivery_id -> wall clock when its first moveL was sent
+        self.first_motion_ns: dict[str, int] = {}  # delivery_id -> wall clock when its first move was sent
+        self.arrival_s: dict[str, float] = {}  # delivery_id -> monotonic time its first copy arrived
+        self.timings_s: dict[str, dict[str, float]] = {}  # delivery_id -> latency breakdown (instrumentation)
         self._deliveries: queue.Queue[DeliveryEvent] = queue.Queue()
         self._jobs: queue.Queue[str] = queue.Queue()
         self._frame: DetectionFrame | None = None
@@ -93,6 +95,7 @@ class RobotAgent:
         self._mill_checked_gen = -1
         self._mill_reason: str | None = None
         self.idle = threading.Event()  # set while the worker waits for a job (tests, bench)
+        self._t_breakdown: tuple | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -145,6 +148,7 @@ class RobotAgent:
             self._frame_cond.notify_all()
 
     def _on_delivery(self, event: DeliveryEvent) -> None:
+        self.arrival_s.setdefault(event.delivery_id, time.monotonic())
         self._deliveries.put(event)
 
     # ------------------------------------------------------------------ intake (acknowledgement)
@@ -296,8 +300,10 @@ class RobotAgent:
     def _run_job(self, rec: JobRecord) -> None:
         self.current_job_id = rec.job_id
         self._step = None
+        t_start = time.monotonic()
         try:
             plan = self._prepare(rec)
+            t_checked = time.monotonic()
         except JobRejected as e:
             self._set(rec, JobState.REJECTED, reason=str(e))
             return
@@ -309,6 +315,8 @@ class RobotAgent:
             return
         try:
             rec = self._set(rec, JobState.PICKING, step="approach", grasp_pose=plan.grasp.grasp_pose, started=True)
+            self._t_breakdown = (rec.delivery_id, self.arrival_s.get(rec.delivery_id, t_start), t_start, t_checked,
+                                 time.monotonic())
             rec = self._pick(rec, plan.grasp)
             rec = self._set(rec, JobState.LOADING, step="mill_ready")
             rec = self._load(rec)
@@ -502,11 +510,23 @@ class RobotAgent:
         if self.current_job_id is not None:
             d = self.current_job_id.removeprefix("job-")
             self.first_motion_ns.setdefault(d, now_ns())
+        breakdown, self._t_breakdown = self._t_breakdown, None
         if joint:
             self.arm.move_joint_to_pose(pose, rc.joint_speed_radps * speed_factor, rc.joint_accel_radps2 * speed_factor)
         else:
             self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor)
         self.counters["moves"] += 1
+        if breakdown is not None:
+            did, t_arr, t_start, t_checked, t_journal = breakdown
+            t_cmd = time.monotonic()
+            b = {"queue_s": t_start - t_arr, "detection_and_checks_s": t_checked - t_start,
+                 "journal_and_publish_s": t_journal - t_checked, "move_command_s": t_cmd - t_journal,
+                 "arrival_to_command_s": t_cmd - t_arr}
+            self.timings_s[did] = b
+            log.info("%s first motion commanded %.1f ms after the delivery arrived (%s)", self.current_job_id,
+                     1e3 * b["arrival_to_command_s"],
+                     ", ".join(f"{k.removesuffix('_s')} {1e3 * v:.1f} ms" for k, v in b.items()
+                               if k != "arrival_to_command_s"))
         t0 = time.monotonic()
         period_s = 1.0 / rc.move_poll_hz
         idle_since: float | None = None
