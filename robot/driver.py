@@ -40,6 +40,12 @@ from schemas.errors import ArmError
 log = logging.getLogger(__name__)
 
 SAFETY_PROTECTIVE_STOP_BIT = 2
+# What ur_rtde prints on stdout when it has lost a link and starts its own reconnect loop.
+_LIB_LINK_MESSAGES = ("Reconnecting", "reconnecting", "Could not receive data", "Lost connection",
+                      "closed the connection")
+# Error texts of ur_rtde that mean the socket underneath is gone.
+_LINK_ERRORS = ("Broken pipe", "End of file", "Connection reset", "Connection refused", "not connected",
+                "Bad file descriptor")
 SAFETY_EMERGENCY_STOP_BIT = 7
 
 
@@ -55,6 +61,7 @@ class _Driver:
         self.io: Any = None
         self.dash: Any = None
         self.opts: dict[str, Any] = {}
+        self.link_broken: str | None = None  # set by the stdout monitor (see child_main)
 
     def handle(self, op: str, a: dict[str, Any]) -> Any:
         fn = getattr(self, f"op_{op}", None)
@@ -62,6 +69,10 @@ class _Driver:
             raise ValueError(f"unknown driver op {op!r}")
         if op != "connect" and self.ctrl is None:
             raise RuntimeError("not connected")
+        if self.link_broken and op != "close":
+            # The library noticed a dropped link and started its own reconnect (new script, TCP and
+            # payload not re-applied, a known segfault): nothing more goes through this process.
+            raise RuntimeError(f"not connected: RTDE link broken ({self.link_broken})")
         return fn(**a)
 
     # -- connection
@@ -75,11 +86,15 @@ class _Driver:
         t0 = time.monotonic()
         self.dash = dashboard_client.DashboardClient(host)
         self.dash.connect()
+        log.info("dashboard connected")
         self.rcv = rtde_receive.RTDEReceiveInterface(host)
         if not self.rcv.isConnected():
             raise RuntimeError(f"RTDE receive interface to {host}:30004 did not start streaming")
+        log.info("receive interface connected")
         self.io = rtde_io.RTDEIOInterface(host)
+        log.info("io interface connected")
         self.ctrl = rtde_control.RTDEControlInterface(host)
+        log.info("control interface connected (program running: %s)", self.ctrl.isProgramRunning())
         self._configure()
         verify = self._verify()
         verify["connect_s"] = time.monotonic() - t0
@@ -203,11 +218,25 @@ class _Driver:
 def child_main() -> int:
     """`python -m robot.driver`: serve JSON-line requests on stdin until it closes."""
     proto = os.fdopen(os.dup(1), "w", buffering=1, encoding="utf-8")
-    os.dup2(2, 1)  # the C++ library prints to fd 1: keep the protocol channel clean
+    # The C++ library prints to fd 1: keep the protocol channel clean, and watch what it prints,
+    # because its messages are the only sign of its silent reconnect after a dropped link.
+    r_fd, w_fd = os.pipe()
+    os.dup2(w_fd, 1)
+    os.close(w_fd)
     sys.stdout = sys.stderr
     logging.basicConfig(level=os.environ.get("PICKCELL_DRIVER_LOG", "WARNING"), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s robot.driver[child]: %(message)s")
     drv = _Driver()
+
+    def monitor() -> None:
+        with os.fdopen(r_fd, "r", encoding="utf-8", errors="replace") as lib_out:
+            for text in lib_out:
+                sys.stderr.write(text)
+                if drv.link_broken is None and any(sig in text for sig in _LIB_LINK_MESSAGES):
+                    drv.link_broken = text.strip()
+                    log.warning("ur_rtde reports a broken link: %s", drv.link_broken)
+
+    threading.Thread(target=monitor, name="ur_rtde-stdout", daemon=True).start()
     while True:
         line = sys.stdin.readline()
         if not line:  # the agent is gone (exit, crash, SIGKILL): stop the arm and leave
@@ -349,7 +378,13 @@ class UrDriverArm:
                 if msg.get("id") != rid:
                     continue
                 if not msg.get("ok"):
-                    raise ArmError(f"{op}: {msg.get('error')}")
+                    err = str(msg.get("error"))
+                    if any(sig in err for sig in _LINK_ERRORS):
+                        # ur_rtde's own reconnect after a dropped link is not to be trusted (it has
+                        # left the control interface writing into a dead socket, or segfaulted):
+                        # replace the whole driver process instead.
+                        raise self._lost(f"{op}: RTDE link broken ({err})")
+                    raise ArmError(f"{op}: {err}")
                 return msg.get("result")
 
     def close(self) -> None:
