@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.config import parse_config
+from schemas.config import parse_config, read_config_text
 from schemas.errors import ConfigError, ImageError, PickcellError
 
 log = logging.getLogger(__name__)
@@ -49,12 +49,7 @@ def _load_toml(config_path: Path | None) -> tuple[Path, Any]:
     if config_path is None:
         raise ConfigError("--config PATH is required: the calibration is written into that file")
     p = Path(config_path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
+    text = read_config_text(p)
     try:
         doc = tomlkit.parse(text)
     except tomlkit.exceptions.ParseError as e:

@@ -40,7 +40,7 @@ import tomlkit
 
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import JobState, JobStatus
-from schemas.config import CellConfig, parse_config
+from schemas.config import CellConfig, parse_config, read_config_text
 from schemas.errors import ConfigError, PickcellError
 
 log = logging.getLogger(__name__)
@@ -171,9 +171,7 @@ class Simulation:
             raise ConfigError(f"--cells must be between 1 and 200, got {cells}")
         path = Path(config_path) if config_path else DEFAULT_CONFIG
         try:
-            self.base = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {path}") from None
+            self.base = tomllib.loads(read_config_text(path))
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"config {path} is not valid TOML: {e}") from None
         self.cfg0 = parse_config(self.base, str(path))

@@ -18,14 +18,10 @@ _EPS = 1e-12
 
 def check_T(T: np.ndarray, name: str = "T") -> np.ndarray:
     """Validate a 4x4 homogeneous transform; raise ValueError naming what is wrong."""
+    from schemas.config import check_transform
+
     T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} rotation part is not a proper rotation")
+    check_transform(T, name)
     return T
 
 

@@ -378,6 +378,13 @@ class MockConfig(Section):
     clamp_s: float = Field(default=0.3, ge=0)
     cycle_s: float = Field(default=1.0, ge=0)
     speed_scale: float = Field(default=1.0, gt=0)  # > 1 runs the motion faster than real time
+    initial_q_rad: Pose6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)  # joints at start / reset
+    table_z_m: float = 0.0  # the table surface in the base frame; released parts land on it
+    vise_region_m: Vec3 = (0.03, 0.03, 0.05)  # half-extents around [mill] vise_pose: released there = in the vise
+    pstop_stops_program: bool = True  # a protective stop also ends the running program (reupload after unlock)
+    pstop_unlock_delay_s: float = Field(default=0.0, ge=0)  # real controllers refuse an unlock for 5 s
+    tick_hz: float = Field(default=500.0, gt=0, le=1000.0)  # control cycle and the fastest RTDE stream
+    max_events: int = Field(default=100_000, ge=100)  # the event log keeps the newest N
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -386,13 +393,6 @@ class MockConfig(Section):
 class SimConfig(Section):
     """`pickcell sim`: where the simulated mobile robot drops parts (base frame) and how long a job may take."""
 
-    initial_q_rad: Pose6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)  # joints at start / reset
-    table_z_m: float = 0.0  # the table surface in the base frame; released parts land on it
-    vise_region_m: Vec3 = (0.03, 0.03, 0.05)  # half-extents around [mill] vise_pose: released there = in the vise
-    pstop_stops_program: bool = True  # a protective stop also ends the running program (reupload after unlock)
-    pstop_unlock_delay_s: float = Field(default=0.0, ge=0)  # real controllers refuse an unlock for 5 s
-    tick_hz: float = Field(default=500.0, gt=0, le=1000.0)  # control cycle and the fastest RTDE stream
-    max_events: int = Field(default=100_000, ge=100)  # the event log keeps the newest N
     delivery_zone_min_m: tuple[float, float] = (0.28, -0.12)
     delivery_zone_max_m: tuple[float, float] = (0.48, 0.12)
     label: str | None = None  # object delivered; default: the first configured object
@@ -506,17 +506,23 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> CellConfig:
         raise ConfigError(format_validation_error(err, data, source)) from None
 
 
+def read_config_text(path: str | Path) -> str:
+    """The text of a config file, or a `ConfigError` that says why it cannot be read."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
+
+
 def load_config(path: str | Path | None) -> CellConfig:
     """Load and validate a cell config; `None` gives the built-in defaults (no objects)."""
     if path is None:
         return CellConfig()
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
+    text = read_config_text(p)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
