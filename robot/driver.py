@@ -435,5 +435,31 @@ class UrDriverArm:
         self._call("restart_control", timeout_s=self.cfg.robot.driver_call_timeout_s + 10.0)
 
 
+class WatchdogKicker:
+    """Kick the controller watchdog from a thread while a short-lived tool drives the arm
+    (the robot agent's supervisor does this itself). A context manager."""
+
+    def __init__(self, arm: UrDriverArm, min_hz: float) -> None:
+        self._arm = arm
+        self._period_s = 1.0 / (3.0 * min_hz)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="watchdog-kicker", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            try:
+                self._arm.kick()
+            except ArmError as e:
+                log.warning("watchdog kick failed: %s", e)
+
+    def __enter__(self) -> WatchdogKicker:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
 if __name__ == "__main__":
     sys.exit(child_main())

@@ -180,7 +180,7 @@ def run_calibrate_handeye(config_path: Path, connect: list[str], *, poses: int =
                           settle_s: float = 0.3, dry_run: bool = False) -> int:
     """Move the arm (holding the target) through a grid, query vision/latest at each, solve, write back."""
     from robot.arm import ArmError
-    from robot.driver import UrDriverArm
+    from robot.driver import UrDriverArm, WatchdogKicker
     from schemas import keys
     from schemas.base import now_ns
     from schemas.bus import ZenohBus
@@ -199,43 +199,47 @@ def run_calibrate_handeye(config_path: Path, connect: list[str], *, poses: int =
         if not arm.ensure_connected():
             raise PickcellError(f"cannot reach the controller at {rc.host}: is `pickcell mock-ur` running?")
         try:
-            for i, pose in enumerate(targets):
-                if dry_run:
-                    log.info("pose %d: %s (dry run)", i, pose)
-                    continue
-                (safe, ik), = arm.check_targets([pose])
-                if not (safe and ik):
-                    log.warning("pose %d %s skipped (safe=%s, ik=%s)", i, pose, safe, ik)
-                    continue
-                arm.move_linear(pose, rc.speed_mps, rc.accel_mps2)
-                deadline = time.monotonic() + rc.move_timeout_s
-                while True:
-                    st = arm.state()
-                    if st.protective_stopped:
-                        raise PickcellError(f"protective stop at calibration pose {i}")
-                    if not st.async_running and math.dist(st.tcp_pose[:3], pose[:3]) < rc.position_tolerance_m:
-                        break
-                    if time.monotonic() > deadline:
-                        arm.stop_linear(rc.accel_mps2)
-                        raise PickcellError(f"calibration pose {i} not reached in {rc.move_timeout_s} s")
-                    time.sleep(0.02)
-                arrived_ns = now_ns() + int(settle_s * 1e9)
-                found = None
-                deadline = time.monotonic() + pick.detection_timeout_s
-                while found is None and time.monotonic() < deadline:
-                    for f in bus.query(keys.latest_key(cfg.cell.id), DetectionFrame, timeout_s=1.0):
-                        if f.stamp_ns >= arrived_ns and f.frame_id == "camera":
-                            d = [x for x in f.detections if x.settled]
-                            if d:
-                                found = max(d, key=lambda x: x.confidence)
+            with WatchdogKicker(arm, rc.watchdog_min_hz):
+                for i, pose in enumerate(targets):
+                    if dry_run:
+                        log.info("pose %d: %s (dry run)", i, pose)
+                        continue
+                    (safe, ik), = arm.check_targets([pose])
+                    if not (safe and ik):
+                        log.warning("pose %d %s skipped (safe=%s, ik=%s)", i, pose, safe, ik)
+                        continue
+                    # Joint-space transfers: the first pose may be far from where the arm stands.
+                    arm.move_joint_to_pose(pose, rc.joint_speed_radps, rc.joint_accel_radps2)
+                    deadline = time.monotonic() + rc.move_timeout_s
+                    while True:
+                        st = arm.state()
+                        if st.protective_stopped:
+                            raise PickcellError(f"protective stop at calibration pose {i}")
+                        if not st.program_running:
+                            raise PickcellError(f"the control program stopped at calibration pose {i}")
+                        if not st.async_running and math.dist(st.tcp_pose[:3], pose[:3]) < rc.position_tolerance_m:
+                            break
+                        if time.monotonic() > deadline:
+                            arm.stop_linear(rc.accel_mps2)
+                            raise PickcellError(f"calibration pose {i} not reached in {rc.move_timeout_s} s")
+                        time.sleep(0.02)
+                    arrived_ns = now_ns() + int(settle_s * 1e9)
+                    found = None
+                    deadline = time.monotonic() + pick.detection_timeout_s
+                    while found is None and time.monotonic() < deadline:
+                        for f in bus.query(keys.latest_key(cfg.cell.id), DetectionFrame, timeout_s=1.0):
+                            if f.stamp_ns >= arrived_ns and f.frame_id == "camera":
+                                d = [x for x in f.detections if x.settled]
+                                if d:
+                                    found = max(d, key=lambda x: x.confidence)
+                        if found is None:
+                            time.sleep(0.1)
                     if found is None:
-                        time.sleep(0.1)
-                if found is None:
-                    log.warning("pose %d: no settled detection of the target", i)
-                    continue
-                p_cam.append(np.asarray(found.position_m))
-                p_base.append(target_in_base(arm.state().tcp_pose, he.target_offset_m))
-                log.info("pose %d: camera %s base %s", i, p_cam[-1].round(4), p_base[-1].round(4))
+                        log.warning("pose %d: no settled detection of the target", i)
+                        continue
+                    p_cam.append(np.asarray(found.position_m))
+                    p_base.append(target_in_base(arm.state().tcp_pose, he.target_offset_m))
+                    log.info("pose %d: camera %s base %s", i, p_cam[-1].round(4), p_base[-1].round(4))
         except ArmError as e:
             raise PickcellError(f"calibration stopped: {e}") from None
         finally:
