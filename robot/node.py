@@ -48,6 +48,9 @@ LOAD_STEPS = ("mill_ready", "door_open", "to_mill", "place", "release", "retreat
               "cycle_start")
 
 
+_KEEP_TIMINGS = 1000  # deliveries whose latency instrumentation is kept in memory
+
+
 class JobRejected(Exception):
     """A check failed before any motion: the job is rejected with this reason."""
 
@@ -148,6 +151,11 @@ class RobotAgent:
             self._frame_cond.notify_all()
 
     def _on_delivery(self, event: DeliveryEvent) -> None:
+        if len(self.arrival_s) > _KEEP_TIMINGS:  # instrumentation only: keep the newest
+            for d in list(self.arrival_s)[: _KEEP_TIMINGS // 2]:
+                self.arrival_s.pop(d, None)
+                self.first_motion_ns.pop(d, None)
+                self.timings_s.pop(d, None)
         self.arrival_s.setdefault(event.delivery_id, time.monotonic())
         self._deliveries.put(event)
 
@@ -450,7 +458,7 @@ class RobotAgent:
             if time.monotonic() >= next_query and not self._usable(frame, rec, min_stamp_ns)[0]:
                 next_query = time.monotonic() + 1.0
                 try:
-                    candidates += self.bus.query(keys.latest_key(self.cell_id), DetectionFrame, timeout_s=0.5)
+                    candidates += self.bus.query(keys.latest_key(self.cell_id), DetectionFrame, timeout_s=0.2)
                 except Exception as e:  # the bus may be reconnecting; the subscription still works
                     log.debug("query %s: %s", keys.latest_key(self.cell_id), e)
             for f in sorted(candidates, key=lambda f: -f.stamp_ns):
