@@ -99,6 +99,7 @@ class RobotAgent:
         self._mill_reason: str | None = None
         self.idle = threading.Event()  # set while the worker waits for a job (tests, bench)
         self._t_breakdown: tuple | None = None
+        self._timing_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -151,12 +152,13 @@ class RobotAgent:
             self._frame_cond.notify_all()
 
     def _on_delivery(self, event: DeliveryEvent) -> None:
-        if len(self.arrival_s) > _KEEP_TIMINGS:  # instrumentation only: keep the newest
-            for d in list(self.arrival_s)[: _KEEP_TIMINGS // 2]:
-                self.arrival_s.pop(d, None)
-                self.first_motion_ns.pop(d, None)
-                self.timings_s.pop(d, None)
-        self.arrival_s.setdefault(event.delivery_id, time.monotonic())
+        with self._timing_lock:
+            if len(self.arrival_s) > _KEEP_TIMINGS:  # instrumentation only: keep the newest
+                for d in list(self.arrival_s)[: _KEEP_TIMINGS // 2]:
+                    self.arrival_s.pop(d, None)
+                    self.first_motion_ns.pop(d, None)
+                    self.timings_s.pop(d, None)
+            self.arrival_s.setdefault(event.delivery_id, time.monotonic())
         self._deliveries.put(event)
 
     # ------------------------------------------------------------------ intake (acknowledgement)
@@ -323,8 +325,9 @@ class RobotAgent:
             return
         try:
             rec = self._set(rec, JobState.PICKING, step="approach", grasp_pose=plan.grasp.grasp_pose, started=True)
-            self._t_breakdown = (rec.delivery_id, self.arrival_s.get(rec.delivery_id, t_start), t_start, t_checked,
-                                 time.monotonic())
+            with self._timing_lock:
+                t_arrival = self.arrival_s.get(rec.delivery_id, t_start)
+            self._t_breakdown = (rec.delivery_id, t_arrival, t_start, t_checked, time.monotonic())
             rec = self._pick(rec, plan.grasp)
             rec = self._set(rec, JobState.LOADING, step="mill_ready")
             rec = self._load(rec)
@@ -517,7 +520,8 @@ class RobotAgent:
         self._check_stop()
         if self.current_job_id is not None:
             d = self.current_job_id.removeprefix("job-")
-            self.first_motion_ns.setdefault(d, now_ns())
+            with self._timing_lock:
+                self.first_motion_ns.setdefault(d, now_ns())
         breakdown, self._t_breakdown = self._t_breakdown, None
         if joint:
             self.arm.move_joint_to_pose(pose, rc.joint_speed_radps * speed_factor, rc.joint_accel_radps2 * speed_factor)
@@ -530,7 +534,8 @@ class RobotAgent:
             b = {"queue_s": t_start - t_arr, "detection_and_checks_s": t_checked - t_start,
                  "journal_and_publish_s": t_journal - t_checked, "move_command_s": t_cmd - t_journal,
                  "arrival_to_command_s": t_cmd - t_arr}
-            self.timings_s[did] = b
+            with self._timing_lock:
+                self.timings_s[did] = b
             log.info("%s first motion commanded %.1f ms after the delivery arrived (%s)", self.current_job_id,
                      1e3 * b["arrival_to_command_s"],
                      ", ".join(f"{k.removesuffix('_s')} {1e3 * v:.1f} ms" for k, v in b.items()
