@@ -238,6 +238,10 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
         "measured_at": "mock move_start event (controller side) vs publish time, same host monotonic clock",
     }
     ok = bool(latencies_s) and not failed and _pct(latencies_s, 99) <= TARGET_P99_S
+    if not failed:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)  # kept (with children.log) when a job failed
     if json_out:
         print(json.dumps(res))  # noqa: T201
     else:
