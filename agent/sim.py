@@ -256,18 +256,24 @@ class Simulation:
         grid of poses, and the fitted `T_base_camera` is written into the cell's config."""
         from robot import frames as F
 
-        tcp = F.pose_to_T(cell.mock.control.world()["tcp_pose"])
+        # At the grasp point of the configured TCP (the controller's own TCP offset may not be
+        # set yet): the target hangs from the flange, wherever the TCP offset is set later.
+        flange = F.pose_to_T(cell.mock.control.world()["flange_pose"])
+        tcp = flange @ F.pose_to_T(cell.cfg.robot.tcp_offset_pose)
         yaw = math.atan2(tcp[1, 0], tcp[0, 0])
         target_id = f"calibration-target-{cell.cell_id}"
+        close_bit = cell.cfg.gripper.close_output_bit
         cell.mock.control.place_part(target_id, self.label, [*tcp[:3, 3], 0.0, 0.0, yaw], width_m=self.spec.width_m,
                                      depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m,
                                      location="gripper")
+        cell.mock.control.set_output(close_bit, True)  # the operator closes the gripper on it
         try:
             r = subprocess.run([*_cli(), "calibrate", "handeye", "--config", str(cell.config_path), "--connect",
                                 self.endpoints[0]], cwd=REPO, capture_output=True, text=True, timeout=600)
         finally:
             with contextlib.suppress(PickcellError):
                 cell.mock.control.remove_part(target_id)
+                cell.mock.control.set_output(close_bit, False)
         (cell.config_path.parent / "calibrate.log").write_text(r.stdout + r.stderr)
         if r.returncode != 0:
             raise PickcellError(f"hand-eye calibration of {cell.cell_id} failed: "

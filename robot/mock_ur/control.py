@@ -92,6 +92,10 @@ class MockControl:
         self.call("place_part", part_id=part_id, label=label, pose=[float(x) for x in pose],
                   size_m=[width_m, width_m if depth_m is None else depth_m, thickness_m], location=location)
 
+    def set_output(self, bit: int, value: bool) -> None:
+        """Set a digital output bit (0-17) as an operator would from the pendant."""
+        self.call("set_output", bit=bit, value=value)
+
     def set_camera(self, connected: bool) -> None:
         """Plug or unplug the simulated camera that renders this world (`mock:` frame source)."""
         self.call("set_camera", connected=connected)

@@ -642,7 +642,10 @@ class Controller:
             self.sync_busy = True
             return False
         if cmd == 29:
+            T_flange_tcp_old = self.T_flange_tcp
             self.T_flange_tcp = F.pose_to_T(self._pose_arg())
+            # A held part hangs from the flange: a new TCP offset does not move it.
+            self.world.rebase_held(F.inv(self.T_flange_tcp) @ T_flange_tcp_old)
             self._update_tcp(0.0, moving=False)
             self.emit("set_tcp", pose=self._pose_arg())
             return True

@@ -506,8 +506,16 @@ class MockServer:
                 pose = [float(x) for x in args["pose"]]
                 if len(pose) != 6:
                     raise ValueError(f"pose needs 6 values [x,y,z,rx,ry,rz], got {len(pose)}")
+                ctl.world.T_base_tcp = ctl.T_base_tcp  # the TCP as it is now (a part handed to the gripper)
                 ctl.world.place_part(str(args["part_id"]), str(args.get("label", "")), pose,
                                      tuple(float(s) for s in size), str(args.get("location", "table")))
+                return None
+            if op == "set_output":
+                bit = int(args["bit"])
+                if not 0 <= bit <= 17:
+                    raise ValueError(f"digital output bit must be 0..17, got {bit}")
+                ctl.do_bits = ctl.do_bits | (1 << bit) if args["value"] else ctl.do_bits & ~(1 << bit)
+                ctl.emit("operator_output", bit=bit, value=bool(args["value"]))
                 return None
             if op == "set_camera":
                 ctl.camera_connected = bool(args["connected"])

@@ -104,6 +104,12 @@ class World:
         self.emit("part", action="placed", part_id=part_id, label=label, pose=list(map(float, pose)),
                   location=location)
 
+    def rebase_held(self, T_tcpnew_tcpold: np.ndarray) -> None:
+        """The TCP offset changed: keep the held part where it is on the flange."""
+        part = self.parts.get(self.held_id) if self.held_id is not None else None
+        if part is not None and part.T_tcp_part is not None:
+            part.T_tcp_part = T_tcpnew_tcpold @ part.T_tcp_part
+
     def remove_part(self, part_id: str) -> None:
         p = self.parts.pop(part_id, None)
         if p is None:

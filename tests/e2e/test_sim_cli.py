@@ -46,3 +46,34 @@ def test_sim_bad_input_is_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "delivery_zone_min_m" in r.stderr
     r = subprocess.run([*pickcell_cmd(), "sim", "--cells", "0"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--cells" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
+    """The configured T_base_camera is off by 5.4 mm and 0.67° (an imperfect calibration);
+    `--calibrate` runs the hand-eye calibration in the simulation first and the job loads."""
+    import math
+
+    import tomlkit
+
+    from robot import frames as F
+
+    doc = tomlkit.parse((REPO / "config" / "cell.example.toml").read_text())
+    T_true = np.array(doc["synthetic"]["T_table_camera"], float)
+    T_err = F.make_T(F.rot_z(math.radians(0.6)) @ F.rot_x(math.radians(0.3)), [0.004, -0.003, 0.002])
+    doc["handeye"]["T_base_camera"] = [[float(v) for v in row] for row in T_err @ T_true]
+    cfg = tmp_path / "off.toml"
+    cfg.write_text(tomlkit.dumps(doc))
+    work = tmp_path / "work"
+    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--config", str(cfg), "--deliveries", "1", "--calibrate", "--json",
+                        "--base-host", "127.0.0.12", "--workdir", str(work)],
+                       cwd=REPO, capture_output=True, text=True, timeout=500)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert r.returncode == 0, (out, r.stderr[-2000:])
+    assert out["loaded"] == 1 and out["jobs"][0]["pick_error_m"] <= 0.002
+    import tomllib
+
+    cal = tomllib.loads((work / "cell-1" / "cell.toml").read_text())["handeye"]
+    T = np.array(cal["T_base_camera"])
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) <= 0.001
+    assert math.degrees(F.rotation_angle_rad(T[:3, :3], T_true[:3, :3])) <= 0.1
+    assert cal["calibration_status"] == "passed" and cal["residual_rms_m"] < 0.001

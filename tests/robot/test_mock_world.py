@@ -187,3 +187,26 @@ def test_place_remove_and_world_view(mock):
         mock.control.remove_part("a")
     with pytest.raises(ArmError, match="pose needs 6"):
         mock.control.place_part("c", "x", [0, 0, 0])
+
+
+def test_part_handed_to_the_gripper_hangs_from_the_flange(arm):
+    """A calibration target handed to the gripper (operator closes it) stays put on the flange
+    when the TCP offset changes, and drops to the table when the gripper opens."""
+    mock, r, c, io = arm
+    tcp = r.getActualTCPPose()
+    mock.control.place_part("target", "puck", [*tcp[:3], 0.0, 0.0, 0.0], location="gripper")
+    mock.control.set_output(G.close_output_bit, True)
+    part = mock.control.part("target")
+    assert part["location"] == "gripper"
+    np.testing.assert_allclose(part["pose"][:3], tcp[:3], atol=1e-9)
+    assert c.setTcp([0.0, 0.0, 0.20, 0.0, 0.0, 0.0])  # a new TCP offset: the part does not move
+    wait_for(lambda: abs(r.getActualTCPPose()[2] - (tcp[2] - 0.05)) < 1e-6, 2, what="the new TCP")
+    np.testing.assert_allclose(mock.control.part("target")["pose"][:3], tcp[:3], atol=1e-9)
+    assert wait_for(lambda: r.getDigitalInState(G.held_input_bit), 2, what="held input")
+    mock.control.set_output(G.close_output_bit, False)  # the gripper opens: the part drops to the table
+    wait_for(lambda: mock.control.part("target")["location"] == "table", 2, what="the part on the table")
+    assert mock.control.part("target")["pose"][2] == pytest.approx(0.02)
+    from schemas.errors import ArmError
+
+    with pytest.raises(ArmError, match="bit must be 0..17"):
+        mock.control.set_output(40, True)
