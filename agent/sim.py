@@ -123,7 +123,7 @@ class Cell:
 
 
 def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints: list[str],
-                     journal_path: Path, vision_rate_hz: float | None) -> str:
+                     journal_path: Path, vision_rate_hz: float | None, watchdog_hz: float | None = None) -> str:
     """The TOML of one simulated cell: the base config with its cell id, mock host and endpoints."""
     data = json.loads(json.dumps(base))  # deep copy of plain TOML data
     data.setdefault("cell", {})["id"] = cell_id
@@ -136,6 +136,8 @@ def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints
         vision["max_rate_hz"] = vision_rate_hz
         data.setdefault("synthetic", {})["rate_hz"] = vision_rate_hz
     data.setdefault("synthetic", {})["scene"] = []
+    if watchdog_hz is not None:
+        data["robot"]["watchdog_min_hz"] = watchdog_hz
     return tomlkit.dumps(data)
 
 
@@ -219,15 +221,19 @@ class Simulation:
                     raise PickcellError(f"the embedded router did not start: {self.router.tail()}")
                 time.sleep(0.05)
         self.endpoints = endpoints
-        # More cells than cores: fewer frames per second per camera keeps the machine responsive.
+        # More cells than cores: fewer frames per second per camera keeps the machine responsive,
+        # and a slower controller watchdog tolerates the scheduling delays of an oversubscribed
+        # machine (K cells are 4K processes here; on a cell PC each agent has its own cores).
         rate = None if self.n_cells == 1 else max(5.0, min(self.cfg0.vision.max_rate_hz, 40.0 / self.n_cells))
+        watchdog_hz = None if self.n_cells == 1 else max(1.0, min(self.cfg0.robot.watchdog_min_hz, 8.0 / self.n_cells))
         for i in range(self.n_cells):
             cell_id = self.cfg0.cell.id if self.n_cells == 1 else f"{self.cfg0.cell.id}-{i + 1}"
             host = self._host(i)
             cdir = self.workdir / cell_id
             cdir.mkdir(exist_ok=True)
             text = cell_config_text(self.base, cell_id=cell_id, host=host, endpoints=endpoints,
-                                    journal_path=cdir / "jobs.sqlite3", vision_rate_hz=rate)
+                                    journal_path=cdir / "jobs.sqlite3", vision_rate_hz=rate,
+                                    watchdog_hz=watchdog_hz)
             cpath = cdir / "cell.toml"
             cpath.write_text(text, encoding="utf-8")
             cell = Cell(i, cell_id, host, cpath, parse_config(tomllib.loads(text), str(cpath)))

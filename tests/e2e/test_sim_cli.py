@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+import tomllib
 
 import numpy as np
 import pytest
@@ -77,3 +78,17 @@ def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) <= 0.001
     assert math.degrees(F.rotation_angle_rad(T[:3, :3], T_true[:3, :3])) <= 0.1
     assert cal["calibration_status"] == "passed" and cal["residual_rms_m"] < 0.001
+
+
+def test_sim_four_cells_through_one_router(tmp_path):
+    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--deliveries", "1", "--cells", "4", "--json",
+                        "--base-host", "127.0.0.13", "--workdir", str(tmp_path)],
+                       cwd=REPO, capture_output=True, text=True, timeout=500)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert r.returncode == 0, (out, r.stderr[-2000:])
+    assert out["deliveries"] == 4 and out["loaded"] == 4
+    assert sorted(j["cell_id"] for j in out["jobs"]) == ["cell-1-1", "cell-1-2", "cell-1-3", "cell-1-4"]
+    assert all(j["pick_error_m"] <= 0.002 for j in out["jobs"])
+    hosts = sorted(tomllib.loads((tmp_path / c / "cell.toml").read_text())["robot"]["host"]
+                   for c in ("cell-1-1", "cell-1-2", "cell-1-3", "cell-1-4"))
+    assert hosts == ["127.0.0.13", "127.0.0.14", "127.0.0.15", "127.0.0.16"]
