@@ -301,11 +301,14 @@ def robot_cmd(
     connect: ConnectOpt = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Log each target and check; move nothing.")] = False,
     journal: Annotated[Path | None, typer.Option(help="Job journal (SQLite); default: the config's pick.journal_path.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
 ) -> None:
     """Run the robot agent: DeliveryEvent -> pick -> load the mill; JobStatus on pickcell/{cell_id}/jobs/*."""
     from robot.node import run_robot
 
-    run_robot(config, connect or [], dry_run=dry_run, journal_path=str(journal) if journal else None)
+    run_robot(config, connect or [], dry_run=dry_run, journal_path=str(journal) if journal else None,
+              tls_dir=tls, identity=identity)
 
 
 def _calibrate_handeye(

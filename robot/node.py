@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from robot import planner
 from robot.arm import Arm, ArmConnectionLost, ArmState, ProtectiveStop
@@ -88,6 +89,7 @@ class RobotAgent:
         self._jobs: queue.Queue[str] = queue.Queue()
         self._frame: DetectionFrame | None = None
         self._frame_cond = threading.Condition()
+        self._preview_jpeg: bytes | None = None  # the vision agent's newest annotated preview
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._handles: list = []
@@ -123,6 +125,7 @@ class RobotAgent:
         self._handles.append(self.bus.liveliness_token(keys.alive_key(self.cell_id, "robot", "arm")))
         self._handles.append(self.bus.subscribe(keys.detections_key(self.cell_id), DetectionFrame, self._on_frame))
         self._handles.append(self.bus.subscribe(keys.delivery_key(self.cell_id), DeliveryEvent, self._on_delivery))
+        self._handles.append(self.bus.subscribe_bytes(keys.preview_key(self.cell_id), self._on_preview))
         for name, fn in (("supervisor", self._supervise), ("intake", self._intake), ("worker", self._work),
                          ("state", self._publish_state_loop)):
             t = threading.Thread(target=fn, name=f"robot-{name}", daemon=True)
@@ -581,7 +584,28 @@ class RobotAgent:
 
     # -- pick
 
+    def _on_preview(self, jpeg: bytes) -> None:
+        self._preview_jpeg = jpeg  # latest-wins; a reference swap, no lock needed
+
+    def picture_path(self, job_id: str) -> Path:
+        """Where a job's picture is kept: beside the journal, `<journal>.pictures/<job_id>.jpg`."""
+        return self.journal.path.with_name(self.journal.path.name + ".pictures") / f"{job_id}.jpg"
+
+    def _keep_picture(self, rec: JobRecord) -> None:
+        """The operator's record of the pick: the vision agent's annotated preview (≤ 2 Hz; the
+        part lies still until the gripper reaches it) at the moment the pick starts."""
+        jpeg = self._preview_jpeg
+        if jpeg is None or str(self.journal.path) == ":memory:":
+            return
+        path = self.picture_path(rec.job_id)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(jpeg)
+        except OSError as e:
+            log.warning("%s: cannot keep the pick picture at %s: %s", rec.job_id, path, e)
+
     def _pick(self, rec: JobRecord, g: planner.GraspPlan) -> JobRecord:
+        self._keep_picture(rec)
         gr = self.cfg.gripper
         self._step = "approach"
         st = self._poll_state()
@@ -742,13 +766,13 @@ def _fmt(pose: Sequence[float] | None) -> str:
 
 
 def run_robot(config_path: object, connect: list[str], *, dry_run: bool = False,
-              journal_path: str | None = None) -> None:
+              journal_path: str | None = None, tls_dir: Path | None = None, identity: str | None = None) -> None:
     """`pickcell robot`: run the agent until SIGINT/SIGTERM."""
     import signal
 
     from robot.driver import UrDriverArm
-    from schemas.bus import ZenohBus
     from schemas.config import load_config
+    from schemas.tls import open_bus
 
     cfg = load_config(config_path)  # type: ignore[arg-type]
     log.info("config: %s", cfg.model_dump_json(include={"robot", "handeye", "pick", "gripper", "mill"}))
@@ -756,7 +780,7 @@ def run_robot(config_path: object, connect: list[str], *, dry_run: bool = False,
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with Journal(journal_path or cfg.pick.journal_path) as journal, \
-            ZenohBus.from_config(cfg.zenoh, connect) as bus:
+            open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:
         arm = UrDriverArm(cfg)
         agent = RobotAgent(cfg, bus, arm, journal, dry_run=dry_run)
         agent.start()

@@ -44,6 +44,8 @@ class Bus(Protocol):
 
     def subscribe(self, key: str, model: type[M], callback: Callable[[M], None]) -> Handle: ...
 
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle: ...
+
     def queryable(self, key: str, handler: QueryHandler) -> Handle: ...
 
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
@@ -199,6 +201,16 @@ class ZenohBus:
 
         return _ZHandle(self.session.declare_subscriber(key, on_sample))
 
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle:
+        """Raw payloads (e.g. the JPEG preview), undecoded, to `callback`."""
+        def on_sample(sample: Any) -> None:
+            try:
+                callback(sample.payload.to_bytes())
+            except Exception:
+                log.exception("subscriber callback for %s failed", key)
+
+        return _ZHandle(self.session.declare_subscriber(key, on_sample))
+
     def queryable(self, key: str, handler: QueryHandler) -> Handle:
         z = self._zenoh
 
@@ -305,6 +317,7 @@ class InMemoryBus:
 
     def publish_bytes(self, key: str, data: bytes, *, encoding: str) -> None:
         self.published.append((key, data))
+        self.inject(key, data)
 
     def subscribe(self, key: str, model: type[M], callback: Callable[[M], None]) -> Handle:
         def on_data(k: str, data: bytes) -> None:
@@ -313,6 +326,11 @@ class InMemoryBus:
                 callback(msg)
 
         entry = (key, on_data)
+        self._subs.append(entry)
+        return _MemHandle(self._subs, entry)
+
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle:
+        entry = (key, lambda k, data: callback(data))
         self._subs.append(entry)
         return _MemHandle(self._subs, entry)
 

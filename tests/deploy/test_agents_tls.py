@@ -38,3 +38,26 @@ def test_agent_with_tls_but_no_identity_is_a_one_line_error(certs):
     r = subprocess.run([*pickcell_cmd(), "vision", "--config", str(EXAMPLE_CONFIG), "--tls", str(certs["cell1"]),
                         "--connect", "tls/127.0.0.1:1"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "identity" in r.stderr
+
+
+def test_robot_agent_acknowledges_a_delivery_through_the_tls_router(cell_router, certs, tmp_path):
+    from agent.amr import DeliveryTracker
+    from robot.mock_ur.launcher import MockUR
+
+    host = "127.0.0.41"
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(EXAMPLE_CONFIG.read_text().replace('host = "127.0.0.1"', f'host = "{host}"'), encoding="utf-8")
+    d = certs["cell1"]
+    with MockUR(host, config_path=cfg):
+        proc = subprocess.Popen([*pickcell_cmd(), "robot", "--config", str(cfg), "--journal", str(tmp_path / "j.sqlite3"),
+                                 "--connect", cell_router, "--tls", str(d), "--identity", "robot"],
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            with client(cell_router, d, "amr") as amr:
+                tracker = DeliveryTracker(amr, CELL)
+                st = tracker.deliver("tls-d1", retry_s=0.2, timeout_s=30)
+                assert st.delivery_id == "tls-d1" and st.job_id == "job-tls-d1"
+                tracker.close()
+            assert proc.poll() is None, proc.stderr.read().decode()[-1500:]
+        finally:
+            stop_process(proc)

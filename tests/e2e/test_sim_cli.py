@@ -25,6 +25,12 @@ def test_sim_three_deliveries_loaded_within_2mm(tmp_path):
         assert job["status"] == "loaded"
         assert job["pick_error_m"] is not None and job["pick_error_m"] <= 0.002, job
         assert job["cycle_s"] > 0
+        # the operator's picture of the pick, kept with the job's record
+        import cv2
+
+        pic = tmp_path / "cell-1" / "jobs.sqlite3.pictures" / f"job-{job['delivery_id']}.jpg"
+        img = cv2.imread(str(pic))
+        assert img is not None and img.shape[:2] == (720, 1280), pic
 
 
 def test_delivery_poses_reproducible_with_seed():
