@@ -111,3 +111,28 @@ class DeliveryTracker:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def run_deliver(config_path: object, delivery_id: str, *, label: str | None, connect: list[str],
+                wait: bool, timeout_s: float, tls_dir: object = None, identity: str | None = None) -> int:
+    """`pickcell deliver`: the AMR bridge's one-shot — announce a delivery, wait for its
+    acknowledgement (and with `wait`, for the job's end), print each JobStatus as a JSON line."""
+    from schemas.config import load_config
+    from schemas.tls import open_bus
+
+    cfg = load_config(config_path)  # type: ignore[arg-type]
+    with open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:  # type: ignore[arg-type]
+        tracker = DeliveryTracker(bus, cfg.cell.id)
+        try:
+            st = tracker.deliver(delivery_id, label=label, amr_id="amr-cli", timeout_s=timeout_s)
+            print(st.model_dump_json(), flush=True)  # noqa: T201 - the command's data output
+            if wait:
+                end = tracker.wait_terminal(delivery_id, timeout_s)
+                if end is not None and end != st:
+                    print(end.model_dump_json(), flush=True)  # noqa: T201
+                if end is None or not end.state.terminal:
+                    raise DeliveryNotAcknowledged(f"job of delivery {delivery_id} did not end within {timeout_s} s")
+                return 0 if end.state.value == "loaded" else 1
+            return 0
+        finally:
+            tracker.close()

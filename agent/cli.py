@@ -256,6 +256,24 @@ def bench_e2e(
 
 
 @app.command()
+def deliver(
+    delivery_id: Annotated[str, typer.Argument(help="The delivery's id (idempotent: repeats never pick twice).")],
+    config: ConfigOpt = None,
+    label: Annotated[str | None, typer.Option(help="Expected object name.")] = None,
+    connect: ConnectOpt = None,
+    wait: Annotated[bool, typer.Option(help="Wait for the job's end; exit 0 only if loaded.")] = False,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", help="Seconds to wait for the ack (and the end).")] = 60.0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """The AMR bridge: announce a delivery on pickcell/{cell_id}/amr/delivery until the robot agent acknowledges it."""
+    from agent.amr import run_deliver
+
+    raise typer.Exit(run_deliver(config, delivery_id, label=label, connect=connect or [], wait=wait,
+                                 timeout_s=timeout_s, tls_dir=tls, identity=identity))
+
+
+@app.command()
 def sim(
     config: ConfigOpt = None,
     deliveries: Annotated[int, typer.Option(help="Deliveries per cell.")] = 3,

@@ -3,6 +3,8 @@ ACL, identities from `--tls DIR --identity NAME`."""
 
 from __future__ import annotations
 
+import json
+import sqlite3
 import subprocess
 
 import pytest
@@ -58,6 +60,15 @@ def test_robot_agent_acknowledges_a_delivery_through_the_tls_router(cell_router,
                 st = tracker.deliver("tls-d1", retry_s=0.2, timeout_s=30)
                 assert st.delivery_id == "tls-d1" and st.job_id == "job-tls-d1"
                 tracker.close()
+            # the AMR bridge's CLI, repeating the same delivery: acknowledged with the same job
+            r = subprocess.run([*pickcell_cmd(), "deliver", "tls-d1", "--config", str(cfg), "--connect", cell_router,
+                                "--tls", str(d), "--identity", "amr", "--timeout-s", "30"],
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0, r.stderr[-1500:]
+            again = json.loads(r.stdout.strip().splitlines()[-1])
+            assert again["job_id"] == "job-tls-d1" and again["delivery_id"] == "tls-d1"
+            with sqlite3.connect(tmp_path / "j.sqlite3") as db:
+                assert db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 1
             assert proc.poll() is None, proc.stderr.read().decode()[-1500:]
         finally:
             stop_process(proc)
