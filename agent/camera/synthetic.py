@@ -438,6 +438,41 @@ def random_scene(cfg: CellConfig, rng: np.random.Generator, count: int,
 # ----------------------------------------------------------------------------- the camera
 
 
+class NoiseBank:
+    """Per-frame sensor noise for a live synthetic stream at < 1 ms a frame (drawing fresh
+    Gaussian noise for 1280x720x3 costs ~35 ms, more than a frame period at 30 Hz).
+
+    A few noise fields are drawn once, a little taller than the image; each frame takes one at a
+    random row offset (a view, no copy) and applies it with saturating uint8 add and subtract.
+    `render_scene(noise=True)` still draws fresh noise, for evaluations.
+    """
+
+    FIELDS = 8
+    SPARE_ROWS = 64
+
+    def __init__(self, std: float, rng: np.random.Generator) -> None:
+        self.std, self._rng = std, rng
+        self._shape: tuple[int, ...] | None = None
+        self._fields: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def apply(self, img: np.ndarray) -> np.ndarray:
+        if self.std <= 0:
+            return img
+        if self._shape != img.shape:
+            h, w, c = img.shape
+            self._fields = []
+            for _ in range(self.FIELDS):
+                n = np.rint(self._rng.standard_normal((h + self.SPARE_ROWS, w, c), dtype=np.float32)
+                            * np.float32(self.std)).astype(np.int16)
+                self._fields.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
+            self._shape = img.shape
+        pos, neg = self._fields[int(self._rng.integers(self.FIELDS))]
+        off = int(self._rng.integers(self.SPARE_ROWS))
+        h = img.shape[0]
+        return cv2.subtract(cv2.add(img, pos[off:off + h]), neg[off:off + h])
+
+
+
 class SyntheticCamera:
     """A `FrameSource` rendering the configured scene (`cfg.synthetic.scene`) or one given in code.
 
@@ -452,6 +487,7 @@ class SyntheticCamera:
                  max_frames: int | None = None) -> None:
         self.cfg = cfg
         self._rng = np.random.default_rng(cfg.synthetic.seed if seed is None else seed)
+        self._noise = NoiseBank(cfg.synthetic.noise_std, self._rng)
         self._scene = list(cfg.synthetic.scene if scene is None else scene)
         self._T = np.asarray(cfg.synthetic.T_table_camera if T_table_camera is None else T_table_camera, float)
         self._pace = pace
@@ -482,11 +518,7 @@ class SyntheticCamera:
         if self._base is None:
             self._base = render_scene(self.cfg, self._scene, self._T, self._rng, noise=False)
         base, truth = self._base
-        img = base
-        if self.cfg.synthetic.noise_std > 0:
-            noisy = base.astype(np.float32)
-            noisy += self._rng.standard_normal(base.shape, dtype=np.float32) * np.float32(self.cfg.synthetic.noise_std)
-            img = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+        img = self._noise.apply(base)
         frame = Frame(image_bgr=img, seq=self._seq, stamp_ns=now_ns(), source="synthetic", truth=truth)
         self._seq += 1
         return frame

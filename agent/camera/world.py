@@ -6,7 +6,7 @@ and a part held still in the gripper (not one carried by a moving arm, nor those
 mill) through the
 camera's *true* pose (`synthetic.T_table_camera`; in the simulated cell the table frame is the
 robot base frame). The noise-free image is rendered again only when the visible scene changes;
-each frame gets fresh sensor noise from a pre-drawn bank (saturating uint8 add/subtract, < 1 ms).
+each frame gets sensor noise from `NoiseBank` (< 1 ms).
 
 A control API that does not answer is a camera failure (`CameraError`): the vision agent retries
 with back-off, as with a real camera. The world may also mark the camera as unplugged
@@ -21,11 +21,10 @@ import math
 import time
 from typing import Any
 
-import cv2
 import numpy as np
 
 from agent.camera.base import Frame
-from agent.camera.synthetic import SceneObject, render_scene
+from agent.camera.synthetic import NoiseBank, SceneObject, render_scene
 from robot import frames as F
 from schemas.base import now_ns
 from schemas.config import CellConfig
@@ -33,7 +32,6 @@ from schemas.errors import ArmError, CameraError
 
 log = logging.getLogger(__name__)
 
-NOISE_BANK = 8
 
 
 def parse_mock_spec(spec: str) -> tuple[str, int]:
@@ -94,18 +92,8 @@ class MockWorldCamera:
         self._scene_key: tuple | None = None
         self._base: np.ndarray | None = None
         self._truth: Any = None
-        self._bank: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._noise = NoiseBank(cfg.synthetic.noise_std, self._rng)
         self._closed = False
-
-    def _noise_bank(self, shape: tuple[int, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
-        if self._bank is None:
-            std = self.cfg.synthetic.noise_std
-            bank = []
-            for _ in range(NOISE_BANK):
-                n = np.rint(self._rng.standard_normal(shape, dtype=np.float32) * np.float32(std)).astype(np.int16)
-                bank.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
-            self._bank = bank
-        return self._bank
 
     def read(self) -> Frame:
         if self._closed:
@@ -128,10 +116,7 @@ class MockWorldCamera:
         if key != self._scene_key:
             self._base, self._truth = render_scene(self.cfg, scene, None, self._rng, noise=False)
             self._scene_key = key
-        img = self._base
-        if self.cfg.synthetic.noise_std > 0:
-            pos, neg = self._noise_bank(img.shape)[int(self._rng.integers(NOISE_BANK))]
-            img = cv2.subtract(cv2.add(img, pos), neg)
+        img = self._noise.apply(self._base)
         frame = Frame(image_bgr=img, seq=self._seq, stamp_ns=stamp_ns, source=self.source, truth=self._truth)
         self._seq += 1
         return frame
