@@ -84,6 +84,15 @@ def _query_times(bus: ZenohBus, key: str, n: int) -> list[float]:
     return times
 
 
+def _wait_route(bus: ZenohBus, key: str, timeout_s: float = 10.0) -> None:
+    """A new queryable's declaration reaches the router asynchronously: ask until it answers."""
+    deadline = time.monotonic() + timeout_s
+    while not bus.query(key, DetectionFrame, timeout_s=1.0):
+        if time.monotonic() > deadline:
+            raise PickcellError(f"bench node: no reply from {key} within {timeout_s} s")
+        time.sleep(0.02)
+
+
 def run_bench_node(config_path: Path | None, *, duration_s: float = 5.0, queries: int = 200,
                    json_out: bool = False) -> dict[str, Any]:
     config = Path(config_path) if config_path is not None else DEFAULT_CONFIG
@@ -128,6 +137,7 @@ def run_bench_node(config_path: Path | None, *, duration_s: float = 5.0, queries
                            "a settled `latest` reply", vision)[0]
             static_key = f"pickcell/{cell}/bench/static"
             static.queryable(static_key, lambda params, payload: latest)
+            _wait_route(bus, static_key)
             _query_times(bus, static_key, 10)  # warm-up of both paths
             _query_times(bus, keys.latest_key(cell), 10)
             q_latest = _percentiles_ms(_query_times(bus, keys.latest_key(cell), queries))
