@@ -272,7 +272,6 @@ class Simulation:
         cell.mock.control.place_part(target_id, self.label, [*tcp[:3, 3], 0.0, 0.0, yaw], width_m=self.spec.width_m,
                                      depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m,
                                      location="gripper")
-        cell.mock.control.set_output(close_bit, True)  # the operator closes the gripper on it
         try:
             r = subprocess.run([*_cli(), "calibrate", "handeye", "--config", str(cell.config_path), "--connect",
                                 self.endpoints[0]], cwd=REPO, capture_output=True, text=True, timeout=600)

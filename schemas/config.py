@@ -274,7 +274,7 @@ class RobotConfig(Section):
     tcp_offset_pose: Pose6 = (0.0, 0.0, 0.15, 0.0, 0.0, 0.0)  # flange -> grasp point, [x,y,z,rx,ry,rz]
     payload_kg: float = Field(default=0.2, ge=0)
     home_q_rad: Pose6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
-    watchdog_min_hz: float = Field(default=10.0, gt=0)
+    watchdog_min_hz: float = Field(default=4.0, gt=0)  # 250 ms: stops a stalled agent, tolerates scheduling noise
     auto_unlock_protective_stop: bool = False
     move_timeout_s: float = Field(default=30.0, gt=0)
     state_rate_hz: float = Field(default=10.0, gt=0)

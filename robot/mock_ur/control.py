@@ -87,8 +87,9 @@ class MockControl:
                    depth_m: float | None = None, thickness_m: float = 0.02, location: str = "table") -> None:
         """Put a part in the world. `pose` = UR pose [x,y,z,rx,ry,rz] (base = table frame) of the
         part's top-face centre, +z out of the face; size: width along the part's x, depth along y,
-        thickness below the top face. `location`: table | vise | gripper (handed to the gripper,
-        held at `pose` relative to the TCP as it is now, e.g. a calibration target)."""
+        thickness below the top face. `location`: table | vise | gripper (handed to the gripper:
+        its output set, the part held at `pose` relative to the TCP as it is now, e.g. a
+        calibration target)."""
         self.call("place_part", part_id=part_id, label=label, pose=[float(x) for x in pose],
                   size_m=[width_m, width_m if depth_m is None else depth_m, thickness_m], location=location)
 

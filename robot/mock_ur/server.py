@@ -507,8 +507,13 @@ class MockServer:
                 if len(pose) != 6:
                     raise ValueError(f"pose needs 6 values [x,y,z,rx,ry,rz], got {len(pose)}")
                 ctl.world.T_base_tcp = ctl.T_base_tcp  # the TCP as it is now (a part handed to the gripper)
+                location = str(args.get("location", "table"))
                 ctl.world.place_part(str(args["part_id"]), str(args.get("label", "")), pose,
-                                     tuple(float(s) for s in size), str(args.get("location", "table")))
+                                     tuple(float(s) for s in size), location)
+                if location == "gripper":
+                    # handed to the gripper = the gripper closed on it, in the same control cycle
+                    # (the world follows the output's level: a low output would drop it at once)
+                    ctl.do_bits |= 1 << ctl.world.gripper_cfg.close_output_bit
                 return None
             if op == "set_output":
                 bit = int(args["bit"])

@@ -74,8 +74,8 @@ def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
     r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--config", str(cfg), "--deliveries", "1", "--calibrate", "--json",
                         "--base-host", "127.0.0.12", "--workdir", str(work)],
                        cwd=REPO, capture_output=True, text=True, timeout=500)
+    assert r.returncode == 0 and r.stdout.strip(), (r.stdout[-2000:], r.stderr[-3000:])
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert r.returncode == 0, (out, r.stderr[-2000:])
     assert out["loaded"] == 1 and out["jobs"][0]["pick_error_m"] <= 0.002
     import tomllib
 

@@ -195,7 +195,7 @@ def test_part_handed_to_the_gripper_hangs_from_the_flange(arm):
     mock, r, c, io = arm
     tcp = r.getActualTCPPose()
     mock.control.place_part("target", "puck", [*tcp[:3], 0.0, 0.0, 0.0], location="gripper")
-    mock.control.set_output(G.close_output_bit, True)
+    assert wait_for(lambda: r.getDigitalOutState(G.close_output_bit), 2, what="gripper output closed with it")
     part = mock.control.part("target")
     assert part["location"] == "gripper"
     np.testing.assert_allclose(part["pose"][:3], tcp[:3], atol=1e-9)
