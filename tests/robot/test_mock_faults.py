@@ -18,50 +18,9 @@ pytestmark = pytest.mark.integration
 HOST = "127.0.0.33"
 
 
-@pytest.fixture(scope="module")
-def mock():
-    with MockUR(HOST) as m:
-        yield m
 
 
-@pytest.fixture
-def fresh(mock):
-    mock.control.reset()
-    return mock
 
-
-@pytest.fixture
-def recv(fresh):
-    import rtde_receive
-
-    r = rtde_receive.RTDEReceiveInterface(HOST)
-    try:
-        yield r
-    finally:
-        r.disconnect()
-
-
-@pytest.fixture
-def ctl(fresh):
-    import rtde_control
-
-    c = rtde_control.RTDEControlInterface(HOST)
-    try:
-        yield c
-    finally:
-        c.disconnect()
-
-
-@pytest.fixture
-def dash(fresh):
-    import dashboard_client
-
-    d = dashboard_client.DashboardClient(HOST)
-    d.connect()
-    try:
-        yield d
-    finally:
-        d.disconnect()
 
 
 def _down(recv, dz_m=0.05):

@@ -10,7 +10,6 @@ import pytest
 
 from robot import frames as F
 from robot import kinematics as K
-from robot.mock_ur.launcher import MockUR
 from robot.mock_ur.rawclient import RawRtdeClient
 from tests.conftest import wait_for
 
@@ -19,38 +18,8 @@ pytestmark = pytest.mark.integration
 HOST = "127.0.0.31"
 
 
-@pytest.fixture(scope="module")
-def mock():
-    with MockUR(HOST) as m:
-        yield m
 
 
-@pytest.fixture
-def fresh(mock):
-    mock.control.reset()
-    return mock
-
-
-@pytest.fixture
-def recv(fresh):
-    import rtde_receive
-
-    r = rtde_receive.RTDEReceiveInterface(HOST)
-    try:
-        yield r
-    finally:
-        r.disconnect()
-
-
-@pytest.fixture
-def ctl(fresh):
-    import rtde_control
-
-    c = rtde_control.RTDEControlInterface(HOST)
-    try:
-        yield c
-    finally:
-        c.disconnect()
 
 
 def _pos_err_m(a, b):
@@ -65,8 +34,7 @@ def test_receive_reads_pose_joints_modes_and_io(fresh, recv):
     pose = recv.getActualTCPPose()
     T = K.fk(q)  # no TCP offset yet: the TCP is the flange
     assert _pos_err_m(pose, T[:3, 3]) < 1e-9
-    # 5e-5: robot.frames.R_to_rotvec loses ~1e-5 rad within 1e-5 of pi (tool pointing down)
-    assert F.rotation_angle_rad(F.rotvec_to_R(pose[3:]), T[:3, :3]) < 5e-5
+    assert F.rotation_angle_rad(F.rotvec_to_R(pose[3:]), T[:3, :3]) < 1e-8
     assert recv.getRobotMode() == 7  # RUNNING
     assert recv.getSafetyMode() == 1  # NORMAL
     assert recv.getRuntimeState() == 1  # no program yet: STOPPED
