@@ -74,7 +74,8 @@ class DeliveryTracker:
                     self._cond.acquire()
                 sends += 1
                 if sends > 1:
-                    log.info("delivery %s re-sent (%d)", delivery_id, sends)
+                    # a few re-sends are routine (the agent's subscription still propagating)
+                    log.log(logging.INFO if sends > 4 else logging.DEBUG, "delivery %s re-sent (%d)", delivery_id, sends)
                 self._cond.wait(retry_s)
             return self.latest[delivery_id]
 
@@ -100,7 +101,7 @@ class DeliveryTracker:
                 if n != seen:
                     seen, last_change_ns = n, t_ns
                 elif t_ns - last_change_ns > resend_s * 1e9 and delivery_id in self._events:
-                    log.info("delivery %s: no status for %.1f s, asking again", delivery_id, resend_s)
+                    log.debug("delivery %s: no status for %.1f s, asking again", delivery_id, resend_s)
                     last_change_ns = t_ns
                     self._cond.release()
                     try:
