@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -25,16 +24,11 @@ from typing import Any
 from schemas import keys
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.errors import PickcellError
+from schemas.procs import free_port, port_open, stop_process
 from schemas.vision import DetectionFrame
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "config" / "cell.example.toml"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
@@ -42,22 +36,10 @@ def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 15.0) -> No
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise PickcellError(f"child exited early with code {proc.returncode}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
+        if port_open("127.0.0.1", port):
+            return
+        time.sleep(0.05)
     raise PickcellError(f"port {port} did not open within {timeout_s} s")
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 def _cpu_s(pid: int) -> float:
@@ -117,7 +99,7 @@ def bench_capture_to_robot(endpoint: str, config: Path, frames: int) -> dict[str
                 col.n = 0
             _wait_count(col, frames, frames / 10 + 30)
         finally:
-            _stop(vision)
+            stop_process(vision)
         lat = list(col.lat_ms)
         if not lat:
             err = vision.stderr.read().decode(errors="replace")[-500:] if vision.stderr else ""
@@ -197,7 +179,7 @@ def bench_router_load(endpoint: str, router_pid: int, k: int, duration_s: float,
             cpu1, t1 = _cpu_s(router_pid), time.monotonic()
             _wait_count(col, rounds * k, 3)
         finally:
-            _stop(pub)
+            stop_process(pub)
     lat = list(col.lat_ms)
     sent = rounds * k
     return {"cells": k, "rate_hz_per_cell": rate_hz, "sent": sent, "received": len(lat),
@@ -208,7 +190,7 @@ def bench_router_load(endpoint: str, router_pid: int, k: int, duration_s: float,
 def run_bench_e2e(config: Path | None, frames: int = 300, duration_s: float = 5.0,
                   cells: tuple[int, ...] = (1, 4, 16), json_out: bool = False) -> None:
     config = config or DEFAULT_CONFIG
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen([*_cli(), "-q", "router", "--listen", endpoint], cwd=REPO,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -217,7 +199,7 @@ def run_bench_e2e(config: Path | None, frames: int = 300, duration_s: float = 5.
         cap = bench_capture_to_robot(endpoint, config, frames)
         loads = [bench_router_load(endpoint, router.pid, k, duration_s) for k in cells]
     finally:
-        _stop(router)
+        stop_process(router)
     if json_out:
         print(json.dumps({"capture_to_robot": cap, "router_load": loads}))
         return

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -28,6 +27,7 @@ from schemas import keys
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.config import load_config
 from schemas.errors import PickcellError
+from schemas.procs import free_port, port_open, stop_process
 from schemas.vision import DetectionFrame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,22 +36,6 @@ DEFAULT_CONFIG = REPO / "config" / "cell.example.toml"
 
 def _cli() -> list[str]:
     return [sys.executable, "-m", "agent.cli"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
 
 
 def _wait(cond: Any, timeout_s: float, what: str, proc: subprocess.Popen | None = None) -> Any:
@@ -98,17 +82,13 @@ def run_bench_node(config_path: Path | None, *, duration_s: float = 5.0, queries
     config = Path(config_path) if config_path is not None else DEFAULT_CONFIG
     cfg = load_config(config)
     cell = cfg.cell.id
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen([*_cli(), "-q", "router", "--listen", endpoint], cwd=REPO,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ})
     vision = None
     try:
-        def router_up() -> bool:
-            with socket.socket() as s:
-                return s.connect_ex(("127.0.0.1", port)) == 0
-
-        _wait(router_up, 15, "the router", router)
+        _wait(lambda: port_open("127.0.0.1", port), 15, "the router", router)
         conf = zenoh_config_json(connect=[endpoint])
         with ZenohBus(conf) as bus, ZenohBus(conf) as static:
             stamps: list[float] = []
@@ -144,8 +124,8 @@ def run_bench_node(config_path: Path | None, *, duration_s: float = 5.0, queries
             q_static = _percentiles_ms(_query_times(bus, static_key, queries))
     finally:
         if vision is not None:
-            _stop(vision)
-        _stop(router)
+            stop_process(vision)
+        stop_process(router)
     result = {
         "frames_per_s": fps, "frames_per_s_target": target_hz, "frames": len(window), "window_s": duration_s,
         "latest_query": q_latest, "static_query_baseline": q_static,

@@ -24,7 +24,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -42,6 +41,7 @@ from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import JobState, JobStatus
 from schemas.config import CellConfig, parse_config, read_config_text
 from schemas.errors import ConfigError, PickcellError
+from schemas.procs import free_port, port_open, stop_process
 
 log = logging.getLogger(__name__)
 
@@ -58,20 +58,6 @@ class JobResult:
     cycle_s: float | None = None
     reason: str | None = None
     part_pose: list[float] = field(default_factory=list)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _port_open(host: str, port: int) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def _cli(python: str = sys.executable) -> list[str]:
@@ -98,13 +84,7 @@ class Child:
             return ""
 
     def stop(self, timeout_s: float = 8.0) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout_s)
+        stop_process(self.proc, timeout_s)
         self._log.close()
 
 
@@ -212,11 +192,11 @@ class Simulation:
         if self.connect:
             endpoints = self.connect
         else:
-            port = _free_port()
+            port = free_port()
             endpoints = [f"tcp/127.0.0.1:{port}"]
             self.router = Child("router", [*_cli(), "router", "--listen", endpoints[0]], self.workdir / "router.log")
             deadline = time.monotonic() + 15
-            while not _port_open("127.0.0.1", port):
+            while not port_open("127.0.0.1", port):
                 if not self.router.alive() or time.monotonic() > deadline:
                     raise PickcellError(f"the embedded router did not start: {self.router.tail()}")
                 time.sleep(0.05)

@@ -265,29 +265,18 @@ class SimArm:
 
     # -- motion
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
-        with self._lock:
-            self._need()
-            if self.protective_stopped or not self.program_running:
-                raise ArmError("moveL refused: protective stop or program not running")
-            self._moves += 1
-            self._log("move_linear", list(pose), speed_mps, accel_mps2)
-            if self.pstop_on_move == self._moves:
-                self.protective_stopped = True
-                self.program_running = False
-                return
-            if self.drop_on_move == self._moves:
-                self._connected = False
-                return
-            self._target = [float(v) for v in pose]
-            self._polls_left = self.move_polls
+        self._start_move("moveL", "move_linear", pose, speed_mps, accel_mps2)
 
     def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
+        self._start_move("moveJ_IK", "move_joint_to_pose", pose, speed_radps, accel_radps2)
+
+    def _start_move(self, ur_name: str, op: str, pose: Sequence[float], speed: float, accel: float) -> None:
         with self._lock:
             self._need()
             if self.protective_stopped or not self.program_running:
-                raise ArmError("moveJ_IK refused: protective stop or program not running")
+                raise ArmError(f"{ur_name} refused: protective stop or program not running")
             self._moves += 1
-            self._log("move_joint_to_pose", list(pose), speed_radps, accel_radps2)
+            self._log(op, list(pose), speed, accel)
             if self.pstop_on_move == self._moves:
                 self.protective_stopped = True
                 self.program_running = False

@@ -33,6 +33,7 @@ from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import DeliveryEvent, JobStatus
 from schemas.config import load_config
 from schemas.errors import PickcellError
+from schemas.procs import free_port, port_open, stop_process
 from schemas.robot import RobotState
 from schemas.vision import Detection, DetectionFrame, PixelBox
 
@@ -40,24 +41,6 @@ log = logging.getLogger(__name__)
 
 BENCH_HOST = "127.0.43.1"
 TARGET_P99_S = 0.050
-
-
-def _free_port(host: str = "127.0.0.1") -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def _port_open(host: str, port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001
@@ -152,17 +135,17 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
                     settled=True, pixel_box=PixelBox(u=640, v=360, w=40, h=40, angle_deg=0.0))
     grasp = grasp_point_base_m(det, "camera", cfg)
 
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     procs: list[subprocess.Popen] = []
     logf = open(tmp / "children.log", "wb")  # noqa: SIM115 - closed in finally
-    mock = MockUR(BENCH_HOST, config_path=cfg_path, control_port=_free_port(BENCH_HOST))
+    mock = MockUR(BENCH_HOST, config_path=cfg_path, control_port=free_port(BENCH_HOST))
     stop_feed = threading.Event()
     try:
         procs.append(subprocess.Popen([py, "-m", "agent.cli", "router", "--listen", endpoint], cwd=repo,
                                       stdout=subprocess.DEVNULL, stderr=logf, env=env))
-        _wait(lambda: _port_open("127.0.0.1", port), 20, "the router")
+        _wait(lambda: port_open("127.0.0.1", port), 20, "the router")
         mock.start()
         procs.append(subprocess.Popen([py, "-m", "agent.cli", "robot", "--config", str(cfg_path), "--connect",
                                        endpoint], cwd=repo, stdout=subprocess.DEVNULL, stderr=logf, env=env))
@@ -218,13 +201,7 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
     finally:
         stop_feed.set()
         for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+            stop_process(p, 10.0)
         mock.stop()
         logf.close()
     ms = 1e3

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -12,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from schemas.procs import free_port, port_open, stop_process  # noqa: F401 - re-exported for the tests
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_CONFIG = REPO / "config" / "cell.example.toml"
 
@@ -19,12 +20,6 @@ EXAMPLE_CONFIG = REPO / "config" / "cell.example.toml"
 def pickcell_cmd() -> list[str]:
     """Run the CLI from this interpreter (the venv the tests run in)."""
     return [sys.executable, "-m", "agent.cli"]
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: float = 0.01, what: str = "condition"):
@@ -37,24 +32,6 @@ def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: fl
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(interval_s)
-
-
-def port_open(host: str, port: int) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
 
 
 @pytest.fixture

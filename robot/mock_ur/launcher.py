@@ -13,8 +13,6 @@ dies starts a reconnect loop that has crashed its process (see tests/robot/test_
 from __future__ import annotations
 
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,17 +22,10 @@ from typing import IO
 
 from robot.mock_ur.control import DEFAULT_CONTROL_PORT, MockControl
 from schemas.errors import ArmError
+from schemas.procs import port_open, stop_process
 
 PORTS = (29999, 30001, 30002, 30003, 30004)
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _port_open(host: str, port: int) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 class MockUR:
@@ -76,7 +67,7 @@ class MockUR:
     def start(self) -> MockUR:
         if self.proc is not None:
             return self
-        if _port_open(self.host, 30004) or _port_open(self.host, self.control_port):
+        if port_open(self.host, 30004) or port_open(self.host, self.control_port):
             raise ArmError(f"{self.host} already serves RTDE or the control port: another mock-ur is running "
                            "there; use another 127.0.0.x")
         self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - lives as long as the child
@@ -92,7 +83,7 @@ class MockUR:
                 raise ArmError(f"mock-ur on {self.host} exited with {code} at start:\n{err.strip()}")
             try:
                 self.control.ping()
-                if all(_port_open(self.host, p) for p in PORTS):
+                if all(port_open(self.host, p) for p in PORTS):
                     return self
             except ArmError:
                 pass
@@ -108,14 +99,7 @@ class MockUR:
         self.control.close()
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout_s)
-        code = self.proc.returncode
+        code = stop_process(self.proc, timeout_s)
         self._cleanup()
         return code
 

@@ -1,0 +1,35 @@
+"""Child processes and loopback ports: the small plumbing that every launcher, benchmark,
+simulation and test shares (the mock controller and each agent run as child processes)."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on `host` right now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def port_open(host: str, port: int, timeout_s: float = 0.2) -> bool:
+    """True when something accepts TCP connections on host:port."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
+    """SIGTERM, then SIGKILL after `timeout_s`; returns the exit code. Safe to call twice."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+    return proc.returncode
