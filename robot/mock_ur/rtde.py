@@ -67,28 +67,18 @@ _REG = re.compile(r"^(input|output)_(int|double|bit)_register_(\d+)$")
 
 def output_type(name: str) -> str | None:
     """The RTDE type of an output variable, None if the controller does not know it."""
-    t = _OUTPUT_TYPES.get(name)
-    if t is not None:
-        return t
-    m = _REG.match(name)
-    if m is None:
-        return None
-    n = int(m.group(3))
-    kind = m.group(2)
-    if kind == "bit":
-        return "BOOL" if 64 <= n <= 127 else None
-    if n > 47:
-        return None
     # outputs may also read back the input registers
-    return "INT32" if kind == "int" else "DOUBLE"
+    return _OUTPUT_TYPES.get(name) or _register_type(name, inputs_only=False)
 
 
 def input_type(name: str) -> str | None:
-    t = _INPUT_TYPES.get(name)
-    if t is not None:
-        return t
+    return _INPUT_TYPES.get(name) or _register_type(name, inputs_only=True)
+
+
+def _register_type(name: str, *, inputs_only: bool) -> str | None:
+    """Type of an `{input,output}_{bit,int,double}_register_N` name, or None if there is none."""
     m = _REG.match(name)
-    if m is None or m.group(1) != "input":
+    if m is None or (inputs_only and m.group(1) != "input"):
         return None
     n = int(m.group(3))
     kind = m.group(2)
