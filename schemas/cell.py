@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from pydantic import Field
-
-from schemas.base import Message
+from schemas.base import JobId, KeyChunk, Message
 
 
 class JobState(StrEnum):
@@ -39,9 +37,9 @@ class DeliveryEvent(Message):
       (`job-{delivery_id}`), so a repeat never starts a second job, even after an agent restart.
     """
 
-    delivery_id: str = Field(min_length=1)
-    label: str | None = None  # expected object name; None = any configured object
-    amr_id: str | None = None
+    delivery_id: KeyChunk
+    label: KeyChunk | None = None  # expected object name; None = any configured object
+    amr_id: KeyChunk | None = None
 
 
 class JobStatus(Message):
@@ -52,8 +50,8 @@ class JobStatus(Message):
     `step` is the last step reached inside picking/loading (e.g. "descend", "door_close").
     """
 
-    job_id: str = Field(min_length=1)
-    delivery_id: str = Field(min_length=1)
+    job_id: JobId
+    delivery_id: KeyChunk
     state: JobState
     reason: str | None = None
     grasp_pose_base: tuple[float, float, float, float, float, float] | None = None  # [x,y,z,rx,ry,rz]

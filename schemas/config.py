@@ -31,7 +31,9 @@ IDENTITY4: Matrix4 = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    """Every config table: frozen, unknown keys refused, and no float accepts nan or ±inf (TOML has both)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 def check_transform(value: Matrix4, name: str) -> Matrix4:
@@ -86,7 +88,7 @@ HsvRange = tuple[int, int, int, int, int, int]
 class ObjectSpec(Section):
     """One object to find. `width_m`/`height_m` are the real size of the face the camera sees."""
 
-    name: str = Field(min_length=1)
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")  # the label on the wire
     width_m: float = Field(gt=0)
     height_m: float = Field(gt=0)
     hsv: tuple[HsvRange, ...] = Field(min_length=1)
@@ -330,6 +332,7 @@ class PickConfig(Section):
     detection_timeout_s: float = Field(default=10.0, gt=0)
     detection_lead_s: float = Field(default=0.0, ge=0)  # a frame stamped this long before the delivery still counts
     journal_path: str = "pickcell-jobs.sqlite3"
+    max_queued: int = Field(default=32, ge=1)  # deliveries waiting beyond this are rejected: "queue full"
 
     @model_validator(mode="after")
     def _zone(self) -> PickConfig:
@@ -410,6 +413,23 @@ class SimConfig(Section):
 # ----------------------------------------------------------------------------- bus
 
 
+class LimitsConfig(Section):
+    """What a receiver accepts, checked before a payload is parsed (bytes), then after (counts).
+
+    A payload over its limit is a logged, counted rejection (`Bus.rejected`); the receiver keeps
+    serving. The defaults are ~20x what the cell sends (a 30 Hz frame of a few detections is
+    ~1-3 KB; a DeliveryEvent ~200 B).
+    """
+
+    detection_frame_bytes: int = Field(default=256 * 1024, ge=1024)
+    max_detections: int = Field(default=64, ge=1)
+    delivery_event_bytes: int = Field(default=4 * 1024, ge=256)
+    job_status_bytes: int = Field(default=16 * 1024, ge=1024)
+    robot_state_bytes: int = Field(default=8 * 1024, ge=1024)
+    preview_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)  # one JPEG preview
+    query_bytes: int = Field(default=4 * 1024, ge=256)  # the payload of a query to a queryable
+
+
 class TlsConfig(Section):
     root_ca_certificate: str
     connect_certificate: str | None = None
@@ -446,6 +466,7 @@ class CellConfig(Section):
     mill: MillConfig = MillConfig()
     mock: MockConfig = MockConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    limits: LimitsConfig = LimitsConfig()
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")

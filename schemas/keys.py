@@ -47,3 +47,8 @@ def jobs_wildcard(cell_id: str) -> str:
 def alive_key(cell_id: str, role: str, name: str) -> str:
     """Liveliness token of one agent, e.g. `pickcell/cell-1/alive/vision/cam-1`."""
     return f"{ROOT}/{_chunk(cell_id, 'cell id')}/alive/{_chunk(role, 'role')}/{_chunk(name, 'name')}"
+
+
+def operator_key(cell_id: str, action: str) -> str:
+    """An operator action served by the robot agent as a queryable, e.g. `pickcell/cell-1/operator/clear-attention`."""
+    return f"{ROOT}/{_chunk(cell_id, 'cell id')}/operator/{_chunk(action, 'operator action')}"

@@ -6,9 +6,10 @@ from typing import Literal
 
 from pydantic import Field
 
-from schemas.base import Message, WireModel
+from schemas.base import KeyChunk, Message, WireModel
 
 Vec3 = tuple[float, float, float]
+MAX_DETECTIONS = 4096  # a hard bound of the model; `[limits] max_detections` is the cell's own (smaller) one
 
 
 class PixelBox(WireModel):
@@ -28,7 +29,7 @@ class Detection(WireModel):
     +x axis to the object's width direction, counter-clockwise about +z.
     """
 
-    label: str = Field(min_length=1)
+    label: KeyChunk
     position_m: Vec3
     yaw_rad: float
     confidence: float = Field(ge=0.0, le=1.0)
@@ -41,8 +42,8 @@ class Detection(WireModel):
 class DetectionFrame(Message):
     """Every processed camera frame, published on `pickcell/{cell_id}/vision/detections`."""
 
-    camera_id: str = Field(min_length=1)
+    camera_id: KeyChunk
     seq: int = Field(ge=0)
     frame_id: Literal["camera", "workspace"]
-    source: str
-    detections: tuple[Detection, ...] = ()
+    source: str = Field(max_length=512)
+    detections: tuple[Detection, ...] = Field(default=(), max_length=MAX_DETECTIONS)
