@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from pydantic import ValidationError
 
 from agent.camera.base import Frame, FrameSource
 from schemas import keys
@@ -166,7 +167,8 @@ class VisionAgent:
         stop = stop or threading.Event()
         vcfg = self.cfg.vision
         handles: list[Handle] = [self.bus.liveliness_token(self.alive_key),
-                                 self.bus.queryable(self.latest_key, self._on_latest_query)]
+                                 self.bus.queryable(self.latest_key, self._on_latest_query,
+                                                    max_bytes=self.cfg.limits.query_bytes)]
         outbox = _Outbox(vcfg.outbox_size)
         publisher = threading.Thread(target=self._publish_loop, args=(outbox,), name="vision-publisher", daemon=True)
         publisher.start()
@@ -244,9 +246,11 @@ class VisionAgent:
     def _handle(self, frame: Frame, outbox: _Outbox, *, preview_now: bool) -> None:
         try:
             msg = self.pipeline.process(frame)
-        except PickcellError as e:
+        except (PickcellError, ValidationError) as e:  # ValidationError: a non-finite or out-of-range result
             self.stats.process_errors += 1
-            log.warning("frame %d from %s rejected: %s (rejected so far: %d)", frame.seq, frame.source, e,
+            why = str(e).splitlines()[0] if not isinstance(e, ValidationError) else \
+                f"invalid result: {e.errors()[0]['loc']}: {e.errors()[0]['msg']}"
+            log.warning("frame %d from %s rejected: %s (rejected so far: %d)", frame.seq, frame.source, why,
                         self.stats.process_errors)
             return
         self.stats.frames_processed += 1
@@ -272,7 +276,11 @@ class VisionAgent:
                     self.stats.publish_errors += 1
                     log.warning("publishing frame %d failed: %s", msg.seq, e)
             if preview is not None:
-                self._publish_preview(*preview)
+                try:
+                    self._publish_preview(*preview)
+                except Exception:  # a bug in the overlay must not stop the detections stream
+                    self.stats.publish_errors += 1
+                    log.exception("the preview of frame %d failed", preview[1].seq)
 
     def _publish_preview(self, image_bgr: np.ndarray, msg: DetectionFrame) -> None:
         import cv2

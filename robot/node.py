@@ -8,13 +8,27 @@ Threads (the Zenoh callbacks only enqueue or store; nothing blocks in them):
   change is committed to the journal before it is published and before the motion it announces.
 - supervisor: keeps the driver alive: restarts it with back-off when it died or lost the link,
   and kicks the controller watchdog between requests.
-- state: RobotState at `robot.state_rate_hz`.
+- state: RobotState at `robot.state_rate_hz`, with the agent's health (`intake_running`,
+  `threads_down`, `attention`, `rejected_payloads`).
+Each runs under `robot.threads.Supervised`: an unexpected exception is logged and counted and the
+thread restarted; while the intake or the worker is down the liveliness token is withdrawn.
+
+Hostile input never reaches the threads: payloads are size-checked before they are parsed
+(`[limits]`), the models refuse non-finite numbers and unsafe ids, frames of another cell, from
+the future or with too many detections are refused and counted, the callback's intake queue is
+bounded (a copy of a delivery already waiting is coalesced; a sender re-sends anything dropped),
+and deliveries beyond `[pick] max_queued` waiting jobs are rejected with "queue full".
 
 Safety rules kept here: no motion unless every check passed (zone, detection freshness, settled,
-confidence, the controller's own isPoseWithinSafetyLimits and getInverseKinematicsHasSolution,
-the arm's readiness); after any stop, reset, reconnect during motion or restart, the agent never
-resumes towards its last target: it re-reads the actual pose and retreats straight up at reduced
-speed, or does not move at all.
+confidence, finite poses, the controller's own isPoseWithinSafetyLimits and
+getInverseKinematicsHasSolution, the arm's readiness); after any stop, reset, reconnect during
+motion or restart, the agent never resumes towards its last target: it re-reads the actual pose
+and retreats straight up at reduced speed, or does not move at all. That recovery runs at once —
+in the failing job, after a protective-stop reset, after a restart, or (a program that ended while
+idle, a retreat that had to wait for the controller) in the worker between jobs — never inside a
+job's checks: a rejected delivery moves nothing. When no safe retreat is possible the agent sets
+`attention` on RobotState and rejects every job until an operator clears it
+(`operator/clear-attention`).
 """
 
 from __future__ import annotations
@@ -29,15 +43,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from robot import planner
 from robot.arm import Arm, ArmConnectionLost, ArmState, ProtectiveStop
 from robot.journal import JobRecord, Journal
+from robot.threads import Supervised, down
 from schemas import keys
 from schemas.base import now_ns
-from schemas.bus import Bus
+from schemas.bus import Bus, Handle
 from schemas.cell import DeliveryEvent, JobState, JobStatus
 from schemas.config import CellConfig
-from schemas.errors import ArmError
+from schemas.errors import ArmError, BusError
+from schemas.operator import CLEAR_ATTENTION, OperatorReply, OperatorRequest
 from schemas.robot import RobotState
 from schemas.vision import Detection, DetectionFrame
 
@@ -50,6 +68,7 @@ LOAD_STEPS = ("mill_ready", "door_open", "to_mill", "place", "release", "retreat
 
 
 _KEEP_TIMINGS = 1000  # deliveries whose latency instrumentation is kept in memory
+INTAKE_QUEUE_MAX = 256  # distinct deliveries waiting for the intake thread; beyond it a copy is dropped
 
 
 class JobRejected(Exception):
@@ -71,6 +90,10 @@ def dist_m(a: Sequence[float], b: Sequence[float]) -> float:
     return math.dist(a[:3], b[:3])
 
 
+def finite(values: Sequence[float] | None) -> bool:
+    return values is not None and all(math.isfinite(float(v)) for v in values)
+
+
 class RobotAgent:
     """See the module docstring. `start()` / `stop()`, or use as a context manager."""
 
@@ -86,6 +109,15 @@ class RobotAgent:
         self.arrival_s: dict[str, float] = {}  # delivery_id -> monotonic time its first copy arrived
         self.timings_s: dict[str, dict[str, float]] = {}  # delivery_id -> latency breakdown (instrumentation)
         self._deliveries: queue.Queue[DeliveryEvent] = queue.Queue()
+        self._pending_ids: set[str] = set()  # delivery ids waiting in _deliveries (bounded, coalesced)
+        self._intake_lock = threading.Lock()
+        self._warned: set[str] = set()
+        self._last_state: ArmState | None = None  # the state loop's newest reading
+        self._attention: str | None = None  # set: the arm needs an operator; every job is rejected
+        self._next_recovery_s = 0.0
+        self._token: Handle | None = None
+        self._token_lock = threading.Lock()
+        self._supervised: list[Supervised] = []
         self._jobs: queue.Queue[str] = queue.Queue()
         self._frame: DetectionFrame | None = None
         self._frame_cond = threading.Condition()
@@ -122,15 +154,24 @@ class RobotAgent:
                 log.warning("journal: %s was %s at step %s when the agent stopped", rec.job_id, rec.state.value,
                             rec.step)
                 self._interrupted.append(rec)
-        self._handles.append(self.bus.liveliness_token(keys.alive_key(self.cell_id, "robot", "arm")))
-        self._handles.append(self.bus.subscribe(keys.detections_key(self.cell_id), DetectionFrame, self._on_frame))
-        self._handles.append(self.bus.subscribe(keys.delivery_key(self.cell_id), DeliveryEvent, self._on_delivery))
-        self._handles.append(self.bus.subscribe_bytes(keys.preview_key(self.cell_id), self._on_preview))
+        lim = self.cfg.limits
+        self._set_token(True)
+        self._handles.append(self.bus.subscribe(keys.detections_key(self.cell_id), DetectionFrame, self._on_frame,
+                                                max_bytes=lim.detection_frame_bytes))
+        self._handles.append(self.bus.subscribe(keys.delivery_key(self.cell_id), DeliveryEvent, self._on_delivery,
+                                                max_bytes=lim.delivery_event_bytes))
+        self._handles.append(self.bus.subscribe_bytes(keys.preview_key(self.cell_id), self._on_preview,
+                                                      max_bytes=lim.preview_bytes))
+        self._handles.append(self.bus.queryable(keys.operator_key(self.cell_id, CLEAR_ATTENTION),
+                                                self._on_clear_attention, max_bytes=lim.query_bytes))
+        rc = self.cfg.robot
         for name, fn in (("supervisor", self._supervise), ("intake", self._intake), ("worker", self._work),
                          ("state", self._publish_state_loop)):
-            t = threading.Thread(target=fn, name=f"robot-{name}", daemon=True)
+            t = Supervised(f"robot-{name}", fn, self._stop, on_change=self._on_thread_change, quiet=(JobStopped,),
+                           backoff_initial_s=rc.reconnect_initial_s, backoff_max_s=rc.reconnect_max_s)
+            self._supervised.append(t)
             t.start()
-            self._threads.append(t)
+            self._threads.append(t.thread)
         log.info("robot agent for cell %s started (dry_run=%s)", self.cell_id, self.dry_run)
 
     def stop(self) -> None:
@@ -140,21 +181,86 @@ class RobotAgent:
         for h in self._handles:
             h.undeclare()
         self._handles.clear()
+        self._set_token(False)
         self.arm.close()
 
     @property
     def rejected_payloads(self) -> int:
-        return sum(self.bus.rejected.values())
+        """Payloads refused at the bus (size, schema) and by the agent (cell, clock, detection count)."""
+        return sum(self.bus.rejected.values()) + self.counters["rejected_frames"] + \
+            self.counters["rejected_deliveries"]
+
+    @property
+    def attention(self) -> str | None:
+        return self._attention
+
+    @property
+    def threads_down(self) -> tuple[str, ...]:
+        return down(self._supervised)
+
+    def _set_token(self, alive: bool) -> None:
+        """The liveliness token is held while the agent takes deliveries (intake and worker up)."""
+        with self._token_lock:
+            if alive and self._token is None and not self._stop.is_set():
+                try:
+                    self._token = self.bus.liveliness_token(keys.alive_key(self.cell_id, "robot", "arm"))
+                except Exception as e:  # the bus may be reconnecting; the next change tries again
+                    log.warning("cannot declare the liveliness token: %s", e)
+            elif not alive and self._token is not None:
+                self._token.undeclare()
+                self._token = None
+
+    def _on_thread_change(self, name: str, running: bool) -> None:
+        if not running:
+            self.counters[f"thread_crashes.{name}"] += 1
+            log.error("%s is down: %s", name, "deliveries are not acknowledged until it restarts"
+                      if name == "robot-intake" else "restarting it")
+        if name in ("robot-intake", "robot-worker"):
+            self._set_token(running and not any(n in ("robot-intake", "robot-worker") for n in self.threads_down))
+
+    def _count_rejection(self, counter: str, what: str, why: str) -> None:
+        self.counters[counter] += 1
+        level = logging.WARNING if what not in self._warned else logging.DEBUG
+        self._warned.add(what)
+        log.log(level, "rejected %s: %s (rejected so far: %d)", what, why, self.counters[counter])
 
     # ------------------------------------------------------------------ callbacks (enqueue only)
 
+    def _frame_problem(self, frame: DetectionFrame) -> str | None:
+        """Why a frame (subscribed or queried) is refused before it is even considered, or None."""
+        if frame.cell_id != self.cell_id:
+            return f"frame for cell {frame.cell_id!r} (this is cell {self.cell_id!r})"
+        if len(frame.detections) > self.cfg.limits.max_detections:
+            return f"{len(frame.detections)} detections > limits.max_detections {self.cfg.limits.max_detections}"
+        ahead_s = (frame.stamp_ns - now_ns()) / 1e9
+        if ahead_s > self.cfg.pick.max_clock_skew_s:
+            return f"stamped {ahead_s:.2f} s in the future > pick.max_clock_skew_s {self.cfg.pick.max_clock_skew_s}"
+        return None
+
     def _on_frame(self, frame: DetectionFrame) -> None:
+        problem = self._frame_problem(frame)
+        if problem is not None:
+            self._count_rejection("rejected_frames", "DetectionFrame", problem)
+            return
         with self._frame_cond:  # latest wins
             if self._frame is None or frame.stamp_ns >= self._frame.stamp_ns:
                 self._frame = frame
             self._frame_cond.notify_all()
 
     def _on_delivery(self, event: DeliveryEvent) -> None:
+        if event.cell_id != self.cell_id:
+            self._count_rejection("rejected_deliveries", "DeliveryEvent",
+                                  f"delivery {event.delivery_id} for cell {event.cell_id!r} (this is {self.cell_id!r})")
+            return
+        with self._intake_lock:
+            if event.delivery_id in self._pending_ids:
+                self.counters["coalesced_deliveries"] += 1  # the waiting copy's answer acknowledges this one too
+                return
+            if len(self._pending_ids) >= INTAKE_QUEUE_MAX:
+                self._count_rejection("rejected_deliveries", "DeliveryEvent (intake full)",
+                                      f"{INTAKE_QUEUE_MAX} deliveries wait for the intake; the sender re-sends")
+                return
+            self._pending_ids.add(event.delivery_id)
         with self._timing_lock:
             if len(self.arrival_s) > _KEEP_TIMINGS:  # instrumentation only: keep the newest
                 for d in list(self.arrival_s)[: _KEEP_TIMINGS // 2]:
@@ -172,13 +278,20 @@ class RobotAgent:
                 ev = self._deliveries.get(timeout=0.1)
             except queue.Empty:
                 continue
-            if ev.cell_id != self.cell_id:
-                log.warning("delivery %s for cell %s ignored (this is cell %s)", ev.delivery_id, ev.cell_id,
-                            self.cell_id)
-                continue
+            with self._intake_lock:
+                self._pending_ids.discard(ev.delivery_id)
             rec, created = self.journal.create(ev.delivery_id, ev.label, ev.stamp_ns)
             if created:
                 self.counters["deliveries"] += 1
+                waiting = self._jobs.qsize()
+                if waiting >= self.cfg.pick.max_queued:
+                    self.counters["queue_full"] += 1
+                    rec = self.journal.update(ev.delivery_id, state=JobState.REJECTED,
+                                              reason=f"queue full: {waiting} deliveries already waiting "
+                                                     f"(pick.max_queued {self.cfg.pick.max_queued})")
+                    log.warning("delivery %s -> %s rejected: %s", ev.delivery_id, rec.job_id, rec.reason)
+                    self._publish(rec)
+                    continue
                 log.info("delivery %s -> %s queued", ev.delivery_id, rec.job_id)
                 self._publish(rec)
                 self._jobs.put(ev.delivery_id)
@@ -189,11 +302,18 @@ class RobotAgent:
                 self._publish(rec)
 
     def _publish(self, rec: JobRecord) -> None:
-        self.bus.publish(keys.job_key(self.cell_id, rec.job_id), JobStatus(
-            cell_id=self.cell_id, stamp_ns=now_ns(), job_id=rec.job_id, delivery_id=rec.delivery_id,
-            state=rec.state, reason=rec.reason, step=rec.step,
-            grasp_pose_base=tuple(rec.grasp_pose) if rec.grasp_pose else None, cycle_s=rec.cycle_s,
-        ), reliable=True)
+        try:
+            msg = JobStatus(cell_id=self.cell_id, stamp_ns=now_ns(), job_id=rec.job_id, delivery_id=rec.delivery_id,
+                            state=rec.state, reason=rec.reason, step=rec.step,
+                            grasp_pose_base=tuple(rec.grasp_pose) if rec.grasp_pose else None, cycle_s=rec.cycle_s)
+            key = keys.job_key(self.cell_id, rec.job_id)
+        except (ValidationError, BusError) as e:  # a journal row from before the id checks, say
+            self._count_rejection("unpublishable_jobs", f"JobStatus of {rec.job_id!r}", str(e).splitlines()[0])
+            return
+        try:
+            self.bus.publish(key, msg, reliable=True)
+        except Exception as e:  # zenoh's own error while the router is away: the sender asks again
+            log.warning("publishing %s %s failed: %s", rec.job_id, rec.state.value, e)
 
     def _set(self, rec: JobRecord, state: JobState | None = None, **kw: object) -> JobRecord:
         new = self.journal.update(rec.delivery_id, state=state, **kw)  # type: ignore[arg-type]
@@ -235,22 +355,61 @@ class RobotAgent:
                 st = self.arm.state()
             except ArmError:
                 st = ArmState(connected=False)
-            self.bus.publish(key, RobotState(
-                cell_id=self.cell_id, stamp_ns=now_ns(), connected=st.connected,
-                tcp_pose_rotvec=tuple(st.tcp_pose) if st.tcp_pose else None,  # type: ignore[arg-type]
-                joints_rad=tuple(st.q_rad) if st.q_rad else None,  # type: ignore[arg-type]
-                robot_mode=st.robot_mode, safety_mode=st.safety_mode, runtime_state=st.runtime_state,
-                digital_in_bits=st.digital_in_bits, digital_out_bits=st.digital_out_bits,
-                current_job_id=self.current_job_id))
+            self._last_state = st
+            down_now = self.threads_down
+            fields = dict(cell_id=self.cell_id, stamp_ns=now_ns(), connected=st.connected,
+                          robot_mode=st.robot_mode, safety_mode=st.safety_mode, runtime_state=st.runtime_state,
+                          digital_in_bits=st.digital_in_bits, digital_out_bits=st.digital_out_bits,
+                          current_job_id=self.current_job_id, intake_running="robot-intake" not in down_now,
+                          threads_down=down_now, attention=self._attention,
+                          rejected_payloads=self.rejected_payloads)
+            poses = dict(tcp_pose_rotvec=tuple(st.tcp_pose) if st.tcp_pose else None,
+                         joints_rad=tuple(st.q_rad) if st.q_rad else None)
+            try:
+                msg = RobotState(**fields, **poses)
+            except ValidationError:  # a non-finite reading from the controller: say so, without it
+                self.counters["nonfinite_states"] += 1
+                msg = RobotState(**fields)
+            try:
+                self.bus.publish(key, msg)
+            except Exception as e:  # zenoh's own error while the router is away
+                log.debug("publishing the robot state failed: %s", e)
+
+    # ------------------------------------------------------------------ operator
+
+    def _on_clear_attention(self, parameters: str, payload: bytes | None) -> OperatorReply:
+        """`operator/clear-attention`: the operator vouches that the arm is clear; jobs are taken again."""
+        try:
+            req = OperatorRequest.model_validate_json(payload or b"")
+        except ValidationError as e:
+            first = e.errors()[0] if e.errors() else {"msg": str(e)}
+            return OperatorReply(cell_id=self.cell_id, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=False,
+                                 detail=f"malformed OperatorRequest: {first['msg']}")
+        if req.cell_id != self.cell_id:
+            return OperatorReply(cell_id=self.cell_id, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=False,
+                                 detail=f"request for cell {req.cell_id!r}; this is {self.cell_id!r}")
+        was = self._attention
+        self._attention = None
+        self._needs_retreat = False
+        self.counters["attention_cleared"] += 1
+        log.warning("operator %s cleared attention (%s)%s", req.identity, was or "none was set",
+                    f": {req.note}" if req.note else "")
+        return OperatorReply(cell_id=self.cell_id, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=True,
+                             detail=f"cleared: {was}" if was else "nothing to clear")
+
+    def _latch_attention(self, reason: str) -> None:
+        self._attention = reason
+        self.counters["attention"] += 1
+        log.error("arm needs attention: %s; every job is rejected until an operator clears it "
+                  "(%s)", reason, keys.operator_key(self.cell_id, CLEAR_ATTENTION))
 
     # ------------------------------------------------------------------ worker
 
     def _work(self) -> None:
-        try:
+        if self._interrupted:
             self._resolve_interrupted()
-        except JobStopped:
-            return
         while not self._stop.is_set():
+            self._recover_between_jobs()
             try:
                 delivery_id = self._jobs.get_nowait()
             except queue.Empty:
@@ -263,10 +422,25 @@ class RobotAgent:
             rec = self.journal.get(delivery_id)
             if rec is None or rec.state.terminal:
                 continue
+            if self._needs_retreat and self._attention is None:
+                # A retreat is owed (the controller was away when it was due): give the arm the
+                # reconnect time to come back and do it now, before this job starts.
+                self._recover_now(self.cfg.robot.reconnect_timeout_s)
             try:
                 self._run_job(rec)
             except JobStopped:
                 return
+            except Exception as e:  # a bug: the job must still end, and the arm be made safe
+                log.exception("%s: unexpected error", rec.job_id)
+                self.counters["job_errors"] += 1
+                self._needs_retreat = self._needs_retreat or self._step is not None
+                self._halt()
+                current = self.journal.get(rec.delivery_id) or rec
+                if not current.state.terminal:
+                    self._set(current, JobState.FAILED, reason=f"internal error during {self._step or 'checks'}: "
+                                                              f"{type(e).__name__}: {e}")
+                if self._needs_retreat:
+                    self._recover_now(self.cfg.robot.reconnect_timeout_s)
             finally:
                 self.current_job_id = None
 
@@ -288,8 +462,7 @@ class RobotAgent:
                 self._set(rec, JobState.LOADED, reason="recovered after restart: the mill reports the cycle")
                 continue
             self._needs_retreat = True
-            ok = self._wait_arm(self.cfg.robot.reconnect_timeout_s) and self._safe_retreat()
-            what = "arm retreated" if ok else "arm not moved"
+            what = self._recover_now(self.cfg.robot.reconnect_timeout_s)
             self._set(rec, JobState.FAILED,
                       reason=f"interrupted: needs attention (agent restarted during {rec.state.value}/{rec.step}; "
                              f"{what})")
@@ -341,6 +514,7 @@ class RobotAgent:
         except ArmConnectionLost as e:
             self._needs_retreat = True
             self._set(rec, JobState.FAILED, reason=f"controller connection lost during {self._step}: {e}")
+            self._recover_now(self.cfg.robot.reconnect_timeout_s)  # at once: when the driver is back
         except JobStopped:
             self._needs_retreat = True
             self._halt()
@@ -350,6 +524,7 @@ class RobotAgent:
             self._needs_retreat = True
             self._halt()
             self._set(rec, JobState.FAILED, reason=f"{e} (during {self._step})")
+            self._recover_now(self.cfg.robot.reconnect_timeout_s)
 
     def _halt(self) -> None:
         try:
@@ -360,21 +535,14 @@ class RobotAgent:
     # -- checks (no motion before they all pass)
 
     def _prepare(self, rec: JobRecord) -> _Plan:
+        """Every check, in order; nothing here moves the arm (a rejected delivery moves nothing)."""
         he = self.cfg.handeye
+        if self._attention is not None:
+            raise JobRejected(f"arm needs attention: {self._attention} (an operator must clear it)")
         if not self._wait_arm(self.cfg.robot.reconnect_timeout_s):
             raise JobRejected(f"arm not ready: controller unreachable for {self.cfg.robot.reconnect_timeout_s:.0f} s")
-        try:
-            st = self.arm.state()
-        except ArmError as e:
-            raise JobRejected(f"arm not ready: {e}") from None
-        if st.connected and not st.program_running and not (st.protective_stopped or st.emergency_stopped):
-            # The program ended while idle (watchdog, a stop on the pendant): restore it, and since
-            # the arm may have stopped anywhere, start from a slow retreat.
-            log.warning("control program not running: re-uploading it before the job")
-            self._restore_control()
-            self._needs_retreat = True
-        if self._needs_retreat and not self._safe_retreat():
-            raise JobRejected("arm needs attention: no safe retreat from its actual pose")
+        if self._needs_retreat:
+            raise JobRejected("arm not ready: its recovery retreat has not been possible yet")
         self._check_mill_poses()
         frame, det = self._wait_detection(rec)
         if frame.frame_id == "camera" and he.calibration_status == "failed":
@@ -387,6 +555,8 @@ class RobotAgent:
         reason = planner.check_plan(grasp, now_ns(), self.cfg.pick)
         if reason:
             raise JobRejected(reason)
+        if self._attention is not None or self._needs_retreat:  # raised meanwhile (a stop while checking)
+            raise JobRejected(f"arm not ready: {self._attention or 'a recovery retreat is owed'}")
         for name, pose, (safe, ik) in zip(("approach", "grasp"), (grasp.approach_pose, grasp.grasp_pose),
                                           self.arm.check_targets([grasp.approach_pose, grasp.grasp_pose]),
                                           strict=True):
@@ -464,7 +634,13 @@ class RobotAgent:
             if time.monotonic() >= next_query and not self._usable(frame, rec, min_stamp_ns)[0]:
                 next_query = time.monotonic() + 1.0
                 try:
-                    candidates += self.bus.query(keys.latest_key(self.cell_id), DetectionFrame, timeout_s=0.2)
+                    for f in self.bus.query(keys.latest_key(self.cell_id), DetectionFrame, timeout_s=0.2,
+                                            max_bytes=self.cfg.limits.detection_frame_bytes):
+                        problem = self._frame_problem(f)
+                        if problem is None:
+                            candidates.append(f)
+                        else:
+                            self._count_rejection("rejected_frames", "DetectionFrame (vision/latest)", problem)
                 except Exception as e:  # the bus may be reconnecting; the subscription still works
                     log.debug("query %s: %s", keys.latest_key(self.cell_id), e)
             for f in sorted(candidates, key=lambda f: -f.stamp_ns):
@@ -520,6 +696,8 @@ class RobotAgent:
         """One motion to `pose`, polled to the end. `joint`: a joint-space transfer (moveJ_IK)."""
         rc = self.cfg.robot
         pose = [float(v) for v in pose]
+        if len(pose) != 6 or not finite(pose):
+            raise ArmError(f"refusing to move to a non-finite or malformed pose {pose}")
         self._check_stop()
         if self.current_job_id is not None:
             d = self.current_job_id.removeprefix("job-")
@@ -712,48 +890,90 @@ class RobotAgent:
         if self._stop.is_set():
             raise JobStopped()
         log.info("protective stop cleared")
-        self._restore_control()
-        if not self._safe_retreat():  # at once, so the arm is clear before anything else happens
-            log.error("no safe retreat after the reset: the next job retries it first")
-            self._needs_retreat = True
+        self._recover_now(rc.reconnect_timeout_s)  # at once, so the arm is clear before anything else happens
 
     def _restore_control(self) -> None:
         try:
             st = self.arm.state()
             if st.connected and not st.program_running:
-                log.info("control program not running after the reset: re-uploading it")
+                log.info("control program not running: re-uploading it")
                 self.arm.restart_control()
         except ArmError as e:
             log.warning("restoring control failed (%s): restarting the driver", e)
             self.arm.close()
 
-    def _safe_retreat(self) -> bool:
-        """Stop, re-read the actual pose, move straight up at reduced speed. False: not moved."""
+    def _recover_between_jobs(self) -> None:
+        """Idle-time recovery, from the state loop's newest reading (no extra controller round trip):
+        a control program that ended while idle (watchdog, a stop on the pendant) is restored and,
+        since the arm may have stopped anywhere, followed by a slow retreat; an owed retreat is done
+        as soon as the arm is ready."""
+        if self._attention is not None or time.monotonic() < self._next_recovery_s:
+            return
+        st = self._last_state
+        if st is None or not st.connected or st.protective_stopped or st.emergency_stopped:
+            return
+        if not st.program_running:
+            log.warning("control program not running while idle: restoring it, then a slow retreat")
+            self._needs_retreat = True
+        if self._needs_retreat:
+            self._next_recovery_s = time.monotonic() + 1.0  # a controller that is not ready: look again in 1 s
+            self._recover_now(0.0)
+            self._last_state = None  # read again by the state loop before the next look
+
+    def _recover_now(self, wait_s: float) -> str:
+        """The owed retreat, now: wait up to `wait_s` for the controller, then `_retreat()`. Returns
+        what happened, for the log and a failed job's reason. A retreat that is impossible latches
+        `attention`; one the controller is not ready for stays owed (done between jobs)."""
+        if not self._needs_retreat:
+            return "arm not moved"
+        try:
+            if not self._wait_arm(wait_s):
+                log.warning("retreat owed: the controller is not reachable yet")
+                return "arm not moved: controller unreachable, retreat owed"
+        except JobStopped:
+            return "arm not moved: agent stopping"
+        outcome = self._retreat()
+        if outcome == "done":
+            return "arm retreated"
+        if outcome == "not ready":
+            return "arm not moved: controller not ready, retreat owed"
+        self._latch_attention(outcome)
+        return f"arm not moved: needs attention ({outcome})"
+
+    def _retreat(self) -> str:
+        """Stop, re-read the actual pose, move straight up at reduced speed.
+
+        Returns "done", "not ready" (stopped, disconnected: try again later), or the reason no safe
+        retreat is possible (the operator must look)."""
         rc = self.cfg.robot
         try:
             self._halt()
             st = self.arm.state()
-            if not st.program_running and not st.protective_stopped:
+            if st.connected and not st.program_running and not (st.protective_stopped or st.emergency_stopped):
                 self._restore_control()
                 st = self.arm.state()
-            if st.tcp_pose is None or st.protective_stopped or st.emergency_stopped or not st.program_running:
-                log.error("no safe retreat: the arm is not ready (%s)", st)
-                return False
+            if not st.connected or st.protective_stopped or st.emergency_stopped or not st.program_running:
+                log.warning("retreat owed: the arm is not ready (%s)", st)
+                return "not ready"
+            if st.tcp_pose is None or not finite(st.tcp_pose):
+                return f"no usable TCP pose to retreat from ({st.tcp_pose})"
             target = planner.offset_pose_z(st.tcp_pose, rc.retreat_height_m)
             (safe, ik), = self.arm.check_targets([target])
             if not (safe and ik):
-                log.warning("no safe retreat above %s (safe=%s, ik=%s): staying where the arm is",
-                            _fmt(st.tcp_pose), safe, ik)
-                self._needs_retreat = False
-                return True
+                return (f"no safe retreat above {_fmt(st.tcp_pose)}: the target is "
+                        f"{'outside the safety limits' if not safe else 'unreachable (no IK solution)'}")
             log.info("safe retreat from %s straight up %.3f m at %.0f %% speed", _fmt(st.tcp_pose),
                      rc.retreat_height_m, 100 * rc.reduced_speed_factor)
             self._move(target, speed_factor=rc.reduced_speed_factor)
+        except ProtectiveStop as e:
+            return f"protective stop during the retreat: {e}"
+        except ArmConnectionLost as e:
+            log.warning("retreat interrupted: %s; still owed", e)
+            return "not ready"
         except ArmError as e:
-            log.error("safe retreat failed: %s", e)
-            return False
+            return f"retreat failed: {e}"
         self._needs_retreat = False
-        return True
+        return "done"
 
 
 def _fmt(pose: Sequence[float] | None) -> str:

@@ -126,6 +126,9 @@ def plan_grasp(det: Detection, frame: DetectionFrame, cfg: CellConfig,
     p_grasp = p_base_m - np.array([0.0, 0.0, cfg.pick.grasp_depth_m])
     grasp_pose = tool_down_pose(p_grasp, tool_yaw)
     approach_pose = offset_pose_z(grasp_pose, cfg.pick.approach_height_m)
+    for name, pose in (("grasp", grasp_pose), ("approach", approach_pose)):
+        if not all(math.isfinite(v) for v in pose):
+            raise ValueError(f"non-finite {name} pose {pose}: refusing to plan a motion to it")
     return GraspPlan(label=det.label, p_base_m=p_base_m, part_yaw_base_rad=part_yaw,
                      tool_yaw_base_rad=tool_yaw, grasp_pose=grasp_pose, approach_pose=approach_pose,
                      confidence=det.confidence, settled=det.settled, frame_stamp_ns=frame.stamp_ns)
@@ -137,6 +140,11 @@ def in_zone(p_base_m: Sequence[float] | np.ndarray, pick: PickConfig) -> bool:
 
 def check_plan(plan: GraspPlan, now_ns: int, pick: PickConfig) -> str | None:
     """The first reason not to pick, or None. Pure: the controller checks come separately."""
+    for name, pose in (("grasp", plan.grasp_pose), ("approach", plan.approach_pose)):
+        if len(pose) != 6 or not all(math.isfinite(float(v)) for v in pose):
+            return f"non-finite {name} pose {list(pose)}: not moving to it"
+    if not math.isfinite(plan.confidence):
+        return f"non-finite confidence {plan.confidence}"
     if plan.confidence < pick.min_confidence:
         return f"low confidence: {plan.confidence:.2f} < min_confidence {pick.min_confidence:.2f}"
     if not plan.settled:

@@ -2,7 +2,8 @@
 
 Only this module imports `zenoh`. Messages are pydantic models sent as JSON
 (encoding application/json). A payload that does not decode into the key's model is logged once
-per key at WARNING, counted in `rejected`, and dropped; the subscriber keeps serving.
+per key at WARNING, counted in `rejected` (under the subscription's key expression), and dropped; the
+subscriber keeps serving. With `max_bytes`, a payload's size is checked before it is parsed.
 
 Delivery semantics (see ../shared/docs/zenoh-notes.md): `publish(..., reliable=True)` uses
 congestion control BLOCK (job and delivery events must not be dropped under load); the default
@@ -42,32 +43,47 @@ class Bus(Protocol):
 
     def publish_bytes(self, key: str, data: bytes, *, encoding: str) -> None: ...
 
-    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None]) -> Handle: ...
+    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None], *,
+                  max_bytes: int | None = None) -> Handle: ...
 
-    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle: ...
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None], *,
+                        max_bytes: int | None = None) -> Handle: ...
 
-    def queryable(self, key: str, handler: QueryHandler) -> Handle: ...
+    def queryable(self, key: str, handler: QueryHandler, *, max_bytes: int | None = None) -> Handle: ...
 
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
-              payload: BaseModel | None = None) -> list[M]: ...
+              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]: ...
 
     def liveliness_token(self, key: str) -> Handle: ...
 
     def close(self) -> None: ...
 
 
+def _reject(key: str, model_name: str, why: str, rejected: collections.Counter[str], warned: set[str]) -> None:
+    """Count and log one refused payload: WARNING the first time per key, DEBUG after."""
+    rejected[key] += 1
+    level = logging.WARNING if key not in warned else logging.DEBUG
+    warned.add(key)
+    log.log(level, "rejected %s on %s: %s (rejected so far: %d)", model_name, key, why, rejected[key])
+
+
 def _decode(model: type[M], key: str, data: bytes, rejected: collections.Counter[str],
-            warned: set[str]) -> M | None:
+            warned: set[str], max_bytes: int | None = None) -> M | None:
+    """The payload as `model`, or None (counted under `key`, the subscription's own key expression,
+    so a sender inventing keys cannot grow the counter). The size is checked before parsing."""
+    if max_bytes is not None and len(data) > max_bytes:
+        _reject(key, model.__name__, f"payload of {len(data)} bytes is over the limit of {max_bytes}",
+                rejected, warned)
+        return None
     try:
         return model.model_validate_json(data)
     except ValidationError as e:
-        rejected[key] += 1
         first = e.errors()[0] if e.errors() else {"loc": (), "msg": str(e)}
-        level = logging.WARNING if key not in warned else logging.DEBUG
-        warned.add(key)
-        log.log(level, "rejected malformed %s on %s: %s: %s (rejected so far: %d)", model.__name__, key,
-                ".".join(str(p) for p in first["loc"]) or "payload", first["msg"], rejected[key])
-        return None
+        where = ".".join(str(p) for p in first["loc"]) or "payload"
+        _reject(key, f"malformed {model.__name__}", f"{where}: {first['msg']}", rejected, warned)
+    except Exception as e:  # anything else a hostile payload provokes is a rejection too, never a crash
+        _reject(key, f"malformed {model.__name__}", f"{type(e).__name__}: {e}"[:200], rejected, warned)
+    return None
 
 
 # ----------------------------------------------------------------------------- zenoh
@@ -190,9 +206,18 @@ class ZenohBus:
     def publish_bytes(self, key: str, data: bytes, *, encoding: str) -> None:
         self.session.put(key, data, encoding=encoding)
 
-    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None]) -> Handle:
+    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None], *,
+                  max_bytes: int | None = None) -> Handle:
         def on_sample(sample: Any) -> None:
-            msg = _decode(model, str(sample.key_expr), sample.payload.to_bytes(), self.rejected, self._warned)
+            try:
+                size = len(sample.payload)
+            except Exception:
+                size = 0
+            if max_bytes is not None and size > max_bytes:  # refused before the bytes are even copied
+                _reject(key, model.__name__, f"payload of {size} bytes is over the limit of {max_bytes}",
+                        self.rejected, self._warned)
+                return
+            msg = _decode(model, key, sample.payload.to_bytes(), self.rejected, self._warned, max_bytes)
             if msg is not None:
                 try:
                     callback(msg)
@@ -201,23 +226,34 @@ class ZenohBus:
 
         return _ZHandle(self.session.declare_subscriber(key, on_sample))
 
-    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle:
-        """Raw payloads (e.g. the JPEG preview), undecoded, to `callback`."""
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None], *,
+                        max_bytes: int | None = None) -> Handle:
+        """Raw payloads (e.g. the JPEG preview), undecoded, to `callback`; oversize ones refused."""
         def on_sample(sample: Any) -> None:
             try:
+                size = len(sample.payload)
+                if max_bytes is not None and size > max_bytes:
+                    _reject(key, "bytes", f"payload of {size} bytes is over the limit of {max_bytes}",
+                            self.rejected, self._warned)
+                    return
                 callback(sample.payload.to_bytes())
             except Exception:
                 log.exception("subscriber callback for %s failed", key)
 
         return _ZHandle(self.session.declare_subscriber(key, on_sample))
 
-    def queryable(self, key: str, handler: QueryHandler) -> Handle:
+    def queryable(self, key: str, handler: QueryHandler, *, max_bytes: int | None = None) -> Handle:
         z = self._zenoh
 
         def on_query(query: Any) -> None:
             with query:
                 try:
                     payload = query.payload.to_bytes() if query.payload is not None else None
+                    if max_bytes is not None and payload is not None and len(payload) > max_bytes:
+                        _reject(key, "query", f"payload of {len(payload)} bytes is over the limit of {max_bytes}",
+                                self.rejected, self._warned)
+                        query.reply_err(f"query payload over {max_bytes} bytes")
+                        return
                     reply = handler(str(query.parameters), payload)
                 except Exception as e:
                     log.exception("queryable %s failed", key)
@@ -229,7 +265,7 @@ class ZenohBus:
         return _ZHandle(self.session.declare_queryable(key, on_query))
 
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
-              payload: BaseModel | None = None) -> list[M]:
+              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]:
         out: list[M] = []
         kwargs: dict[str, Any] = {"timeout": timeout_s}
         if payload is not None:
@@ -238,7 +274,7 @@ class ZenohBus:
             if reply.ok is None:
                 log.debug("query %s: error reply %s", key, reply.err.payload.to_string())
                 continue
-            msg = _decode(model, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), self.rejected, self._warned)
+            msg = _decode(model, key, reply.ok.payload.to_bytes(), self.rejected, self._warned, max_bytes)
             if msg is not None:
                 out.append(msg)
         return out
@@ -319,9 +355,10 @@ class InMemoryBus:
         self.published.append((key, data))
         self.inject(key, data)
 
-    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None]) -> Handle:
+    def subscribe(self, key: str, model: type[M], callback: Callable[[M], None], *,
+                  max_bytes: int | None = None) -> Handle:
         def on_data(k: str, data: bytes) -> None:
-            msg = _decode(model, k, data, self.rejected, self._warned)
+            msg = _decode(model, key, data, self.rejected, self._warned, max_bytes)
             if msg is not None:
                 callback(msg)
 
@@ -329,25 +366,41 @@ class InMemoryBus:
         self._subs.append(entry)
         return _MemHandle(self._subs, entry)
 
-    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None]) -> Handle:
-        entry = (key, lambda k, data: callback(data))
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes], None], *,
+                        max_bytes: int | None = None) -> Handle:
+        def on_data(k: str, data: bytes) -> None:
+            if max_bytes is not None and len(data) > max_bytes:
+                _reject(key, "bytes", f"payload of {len(data)} bytes is over the limit of {max_bytes}",
+                        self.rejected, self._warned)
+                return
+            callback(data)
+
+        entry = (key, on_data)
         self._subs.append(entry)
         return _MemHandle(self._subs, entry)
 
-    def queryable(self, key: str, handler: QueryHandler) -> Handle:
-        entry = (key, handler)
+    def queryable(self, key: str, handler: QueryHandler, *, max_bytes: int | None = None) -> Handle:
+        def guarded(params: str, body: bytes | None) -> BaseModel | None:
+            if max_bytes is not None and body is not None and len(body) > max_bytes:
+                _reject(key, "query", f"payload of {len(body)} bytes is over the limit of {max_bytes}",
+                        self.rejected, self._warned)
+                return None
+            return handler(params, body)
+
+        entry = (key, guarded)
         self._queryables.append(entry)
         return _MemHandle(self._queryables, entry)
 
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
-              payload: BaseModel | None = None) -> list[M]:
+              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]:
         out = []
         body = payload.model_dump_json().encode() if payload is not None else None
         for pattern, handler in list(self._queryables):
             if _key_matches(pattern, key) or _key_matches(key, pattern):
                 reply = handler("", body)
                 if reply is not None:
-                    msg = _decode(model, key, reply.model_dump_json().encode(), self.rejected, self._warned)
+                    msg = _decode(model, key, reply.model_dump_json().encode(), self.rejected, self._warned,
+                                  max_bytes)
                     if msg is not None:
                         out.append(msg)
         return out

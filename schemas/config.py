@@ -331,6 +331,7 @@ class PickConfig(Section):
     min_confidence: float = Field(default=0.5, ge=0, le=1)
     detection_timeout_s: float = Field(default=10.0, gt=0)
     detection_lead_s: float = Field(default=0.0, ge=0)  # a frame stamped this long before the delivery still counts
+    max_clock_skew_s: float = Field(default=0.5, ge=0)  # a frame stamped further in the future is refused
     journal_path: str = "pickcell-jobs.sqlite3"
     max_queued: int = Field(default=32, ge=1)  # deliveries waiting beyond this are rejected: "queue full"
 

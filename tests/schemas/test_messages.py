@@ -61,7 +61,7 @@ def test_in_memory_bus_rejects_malformed_and_keeps_serving():
     bus.inject("pickcell/c/jobs/1", b'{"cell_id": "c"}')
     bus.publish("pickcell/c/jobs/2", DeliveryEvent(cell_id="c", stamp_ns=5, delivery_id="d1"))
     assert [e.delivery_id for e in got] == ["d1"]
-    assert bus.rejected["pickcell/c/jobs/1"] == 2
+    assert bus.rejected[keys.jobs_wildcard("c")] == 2  # counted under the subscription, not the sender's key
 
 
 def test_schemas_export(tmp_path):
