@@ -13,6 +13,7 @@ every caller responsive (watchdog kicks, bus traffic) during a motion.
 from __future__ import annotations
 
 import math
+import numbers
 import threading
 import time
 from collections.abc import Sequence
@@ -28,6 +29,47 @@ class ArmConnectionLost(ArmError):
 
 class ProtectiveStop(ArmError):
     """The controller reports a protective or emergency stop."""
+
+
+class InvalidTarget(ArmError):
+    """A pose, speed or acceleration that must never reach the controller: not a finite number,
+    or a pose that is not 6 numbers. Raised before anything is sent."""
+
+
+POSE_LEN = 6  # [x, y, z, rx, ry, rz] (m, rotation vector rad), or 6 joint angles (rad)
+
+
+def checked_target(op: str, pose: Any = None, *, pose_name: str = "pose", **scalars: Any) -> list[float]:
+    """Check one motion call's arguments before they leave the process; return the pose as floats
+    (empty when no pose is given).
+
+    `pose` (when given) must be 6 finite real numbers; every keyword (e.g. `speed_mps=`,
+    `accel_mps2=`) one finite real number. Raises `InvalidTarget` with one line naming the op and
+    the bad value. NaN or inf in a target is a bug upstream (a failed transform, a division by
+    zero): refusing it here keeps it from ever becoming a motion. Pure; used by every `Arm`.
+    """
+
+    def number(name: str, v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise InvalidTarget(f"{op}: {name} = {v!r} is not a number: refused before reaching the controller")
+        f = float(v)
+        if not math.isfinite(f):
+            raise InvalidTarget(f"{op}: {name} = {f!r} is not finite: refused before reaching the controller")
+        return f
+
+    out: list[float] = []
+    if pose is not None:
+        try:
+            vals = list(pose)
+        except TypeError:
+            raise InvalidTarget(f"{op}: {pose_name} = {pose!r} is not a sequence of {POSE_LEN} numbers") from None
+        if len(vals) != POSE_LEN:
+            raise InvalidTarget(f"{op}: {pose_name} has {len(vals)} values, not {POSE_LEN} "
+                                "([x, y, z, rx, ry, rz]): refused before reaching the controller")
+        out = [number(f"{pose_name}[{i}]", v) for i, v in enumerate(vals)]
+    for name, v in scalars.items():
+        number(name, v)
+    return out
 
 
 @dataclass(frozen=True)
@@ -250,6 +292,7 @@ class SimArm:
 
     # -- checks
     def check_targets(self, poses: Sequence[Sequence[float]]) -> list[tuple[bool, bool]]:
+        poses = [checked_target("check_targets", p, pose_name=f"poses[{i}]") for i, p in enumerate(poses)]
         self._need()
         self._log("check_targets", [list(p) for p in poses])
         lo, hi = self.cfg.mock.safety_min_m, self.cfg.mock.safety_max_m
@@ -265,10 +308,12 @@ class SimArm:
 
     # -- motion
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
-        self._start_move("moveL", "move_linear", pose, speed_mps, accel_mps2)
+        target = checked_target("move_linear", pose, speed_mps=speed_mps, accel_mps2=accel_mps2)
+        self._start_move("moveL", "move_linear", target, speed_mps, accel_mps2)
 
     def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
-        self._start_move("moveJ_IK", "move_joint_to_pose", pose, speed_radps, accel_radps2)
+        target = checked_target("move_joint_to_pose", pose, speed_radps=speed_radps, accel_radps2=accel_radps2)
+        self._start_move("moveJ_IK", "move_joint_to_pose", target, speed_radps, accel_radps2)
 
     def _start_move(self, ur_name: str, op: str, pose: Sequence[float], speed: float, accel: float) -> None:
         with self._lock:
@@ -288,6 +333,7 @@ class SimArm:
             self._polls_left = self.move_polls
 
     def stop_linear(self, decel_mps2: float) -> None:
+        checked_target("stop_linear", decel_mps2=decel_mps2)
         with self._lock:
             self._need()
             self._log("stop_linear", decel_mps2)

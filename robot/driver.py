@@ -34,7 +34,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from robot.arm import ArmConnectionLost, ArmState
+from robot.arm import ArmConnectionLost, ArmState, checked_target
 from schemas.errors import ArmError
 
 log = logging.getLogger(__name__)
@@ -296,9 +296,11 @@ class UrDriverArm:
             self._kill()
             rc = self.cfg.robot
             try:
+                tcp_pose = checked_target("connect", rc.tcp_offset_pose, pose_name="tcp_offset_pose",
+                                          payload_kg=rc.payload_kg, watchdog_min_hz=rc.watchdog_min_hz)
                 self._spawn()
                 self.last_connect = self._call("connect", {
-                    "host": rc.host, "tcp_pose": list(rc.tcp_offset_pose), "payload_kg": rc.payload_kg,
+                    "host": rc.host, "tcp_pose": tcp_pose, "payload_kg": rc.payload_kg,
                     "watchdog_hz": rc.watchdog_min_hz,
                 }, timeout_s=rc.driver_call_timeout_s + 10.0, require_connected=False)
             except ArmError as e:
@@ -405,22 +407,28 @@ class UrDriverArm:
             raise self._lost("RTDE link lost")
         return st
 
+    # Every op that carries a pose, speed or acceleration checks it (`checked_target`) before
+    # anything is written to the child: a NaN never reaches ur_rtde or the controller.
     def check_targets(self, poses: Sequence[Sequence[float]]) -> list[tuple[bool, bool]]:
-        res = self._call("check_targets", {"poses": [[float(v) for v in p] for p in poses]})
+        checked = [checked_target("check_targets", p, pose_name=f"poses[{i}]") for i, p in enumerate(poses)]
+        res = self._call("check_targets", {"poses": checked})
         return [(bool(a), bool(b)) for a, b in res]
 
     def in_remote_control(self) -> bool:
         return bool(self._call("remote"))
 
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
-        self._call("move_l", {"pose": [float(v) for v in pose], "speed_mps": speed_mps, "accel_mps2": accel_mps2})
+        target = checked_target("move_linear", pose, speed_mps=speed_mps, accel_mps2=accel_mps2)
+        self._call("move_l", {"pose": target, "speed_mps": float(speed_mps), "accel_mps2": float(accel_mps2)})
 
     def move_joint_to_pose(self, pose: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
-        self._call("move_j_ik", {"pose": [float(v) for v in pose], "speed_radps": speed_radps,
-                                 "accel_radps2": accel_radps2})
+        target = checked_target("move_joint_to_pose", pose, speed_radps=speed_radps, accel_radps2=accel_radps2)
+        self._call("move_j_ik", {"pose": target, "speed_radps": float(speed_radps),
+                                 "accel_radps2": float(accel_radps2)})
 
     def stop_linear(self, decel_mps2: float) -> None:
-        self._call("stop_l", {"decel_mps2": decel_mps2})
+        checked_target("stop_linear", decel_mps2=decel_mps2)
+        self._call("stop_l", {"decel_mps2": float(decel_mps2)})
 
     def set_output(self, bit: int, value: bool) -> None:
         self._call("set_do", {"bit": bit, "value": bool(value)})
