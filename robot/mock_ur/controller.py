@@ -46,13 +46,40 @@ RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PA
 REALTIME_CMDS = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 NOOP_CMDS = {7, 8, 18, 19, 20, 21, 42, 52, 53, 56, 57, 59, 62, 63, 64, 12, 51}
 
-_MOVEL_RE = re.compile(r"movel\(\s*p\[([^\]]*)\]\s*(?:,\s*a\s*=\s*([-\d.eE+]+))?\s*(?:,\s*v\s*=\s*([-\d.eE+]+))?")
-_MOVEJ_RE = re.compile(r"movej\(\s*\[([^\]]*)\]\s*(?:,\s*a\s*=\s*([-\d.eE+]+))?\s*(?:,\s*v\s*=\s*([-\d.eE+]+))?")
+# a/v: any number token, `nan`/`inf` included (they must reach the non-finite check, not a default)
+_MOVEL_RE = re.compile(r"movel\(\s*p\[([^\]]*)\]\s*(?:,\s*a\s*=\s*([-+.\w]+))?\s*(?:,\s*v\s*=\s*([-+.\w]+))?")
+_MOVEJ_RE = re.compile(r"movej\(\s*\[([^\]]*)\]\s*(?:,\s*a\s*=\s*([-+.\w]+))?\s*(?:,\s*v\s*=\s*([-+.\w]+))?")
 _SETDO_RE = re.compile(r"^\s*set_(standard_|configurable_|tool_)?digital_out\(\s*(\d+)\s*,\s*(True|False|true|false|1|0)\s*\)")
+
+
+# How many input_double_register arguments (from 0) each command reads (protocol doc section
+# 9.5). A real controller raises a runtime error on a non-finite argument: the program halts with a
+# script error before anything moves (`_non_finite_arg`). Commands 66-71 are not modelled.
+DOUBLE_ARGS = {1: 8, 2: 8, 3: 8, 4: 8, 6: 18, 9: 8, 10: 8, 11: 11, 12: 9, 15: 1, 16: 1, 17: 4, 20: 1,
+               21: 1, 24: 11, 25: 6, 29: 6, 30: 14, 33: 1, 34: 1, 35: 1, 36: 6, 37: 6, 39: 12, 41: 14,
+               44: 12, 46: 6, 51: 13, 52: 6, 55: 6, 56: 7, 57: 7, 59: 3, 60: 6, 61: 14, 62: 6, 65: 10}
+COMMAND_NAMES = {1: "moveJ", 2: "moveJ_IK", 3: "moveL", 4: "moveL_FK", 6: "forceMode", 9: "speedJ",
+                 10: "speedL", 11: "servoJ", 12: "servoC", 15: "speedStop", 16: "servoStop", 17: "setPayload",
+                 24: "servoL", 29: "setTcp", 30: "getInverseKinematics", 33: "stopL", 34: "stopJ",
+                 35: "setWatchdog", 36: "isPoseWithinSafetyLimits", 37: "isJointsWithinSafetyLimits",
+                 41: "jogStart", 44: "getForwardKinematics", 45: "movePath", 46: "getInverseKinematics",
+                 51: "moveUntilContact", 60: "getInverseKinematicsHasSolution",
+                 61: "getInverseKinematicsHasSolution", 65: "setTargetPayload"}
 
 
 def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",") if x.strip()]
+
+
+def _number(token: str | None, default: float) -> float:
+    """A path line's a=/v= value: `nan`/`inf` parse (and are refused at run time); no or an
+    unreadable token gives the default."""
+    if not token:
+        return default
+    try:
+        return float(token)
+    except ValueError:
+        return default
 
 
 class Controller:
@@ -487,10 +514,13 @@ class Controller:
                 ml, mj = _MOVEL_RE.search(line), _MOVEJ_RE.search(line)
                 for kind, mm in (("L", ml), ("J", mj)):
                     if mm is not None:
-                        vals = _floats(mm.group(1))
+                        try:
+                            vals = _floats(mm.group(1))
+                        except ValueError:
+                            continue
                         if len(vals) == 6:
-                            a = float(mm.group(2)) if mm.group(2) else 1.2
-                            v = float(mm.group(3)) if mm.group(3) else 0.25
+                            a = _number(mm.group(2), 1.2)
+                            v = _number(mm.group(3), 0.25)
                             path.append((kind, np.asarray(vals), v, a))
         if self.runtime_state == PLAYING:
             self._end_program("replaced by a new program")
@@ -565,20 +595,39 @@ class Controller:
             return
         off = self.reg_off
         cmd = self.in_int[off]
-        if cmd in REALTIME_CMDS:
-            self._realtime(cmd, now_s)
-            self._set_out_int(off, 1)
-            return
         if cmd == 0:
             if self.executing or self.out_int[off] != 1:
                 self.executing = False
                 self._set_out_int(off, 1)
             return
-        if self.executing:
+        realtime = cmd in REALTIME_CMDS
+        if self.executing and not realtime:
+            return
+        bad = self._non_finite_arg(cmd)
+        if bad is not None:
+            self._halt_program(bad)
+            return
+        if realtime:
+            self._realtime(cmd, now_s)
+            self._set_out_int(off, 1)
             return
         self.executing = True
         if self._command(cmd, now_s):
             self._set_out_int(off, 2)
+
+    def _non_finite_arg(self, cmd: int) -> str | None:
+        """The script-error reason when a command's target, speed or acceleration is NaN or inf
+        (checked before the command runs: the arm does not move at all), else None."""
+        name = COMMAND_NAMES.get(cmd, f"command {cmd}")
+        for i, x in enumerate(self._dbls(0, DOUBLE_ARGS.get(cmd, 0))):
+            if not math.isfinite(x):
+                return f"{name}: argument {i} (input_double_register_{self.reg_off + i}) = {x} is not finite"
+        if cmd == 45:
+            for k, (kind, target, v, a) in enumerate(self.path):
+                vals = [*target.tolist(), v, a]
+                if not all(math.isfinite(x) for x in vals):
+                    return f"{name}: waypoint {k} (move{kind.lower()}) {vals} is not finite"
+        return None
 
     def _pose_arg(self) -> list[float]:
         return self._dbls(0, 6)
