@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.metadata
+import re
 import subprocess
 import sys
 import textwrap
 import time
+import tomllib
 
 import numpy as np
 import pytest
@@ -57,8 +60,19 @@ def test_drop_by_connection_index(fresh, recv):
         other.disconnect()
 
 
-def test_control_link_drop_crashes_the_1_6_5_client_in_its_reconnect_loop(fresh):
-    """A drop of RTDEControlInterface's RTDE link, in a throwaway child process.
+def _pinned_ur_rtde() -> str:
+    """The ur-rtde version pyproject.toml pins (`ur-rtde==X`)."""
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    for dep in deps:
+        m = re.fullmatch(r"\s*ur[-_]rtde\s*==\s*([^\s;,]+)\s*", dep)
+        if m is not None:
+            return m.group(1)
+    pytest.fail(f"pyproject.toml no longer pins ur-rtde to one version (dependencies: {deps}); this canary "
+                "records the crash of one pinned version: pin it again, or rewrite the canary", pytrace=False)
+
+
+def test_canary_pinned_ur_rtde_crashes_when_its_control_link_drops(fresh):
+    """Canary for the pinned ur_rtde: a drop of RTDEControlInterface's RTDE link, in a throwaway child.
 
     Observed with ur_rtde 1.6.5 against this mock (4 of 4 runs): the client prints "Could not
     receive data from robot... End of file", then loops "Reconnecting... / Successfully
@@ -66,8 +80,18 @@ def test_control_link_drop_crashes_the_1_6_5_client_in_its_reconnect_loop(fresh)
     script (stopScript) and re-uploads it, then drops its own new link ~10 ms later — and within
     about 0.5 s the process dies with SIGSEGV (exit -11). `isConnected()` stays True and
     `isProgramRunning()` turns False while it loops. The mock keeps serving everyone else.
-    The robot agent must therefore run its control client in a process it can restart.
+    The robot agent therefore runs its control client in a process it can restart (robot/driver.py).
+
+    This records a defect of the library, not of pickcell: if the client stops dying, or another
+    version is installed, the test says so and what to revisit, rather than failing as if pickcell broke.
     """
+    pinned = _pinned_ur_rtde()
+    installed = importlib.metadata.version("ur-rtde")
+    if installed != pinned:
+        pytest.fail(f"ur_rtde {installed} is installed but pyproject.toml pins {pinned}: this canary records "
+                    f"the crash of ur_rtde {pinned}; install the pinned version (pip install -e .), or, if the "
+                    "pin is moving, re-run this canary against the new version and update it and the docs",
+                    pytrace=False)
     child = textwrap.dedent(f"""
         import time, rtde_control
         c = rtde_control.RTDEControlInterface("{HOST}")
@@ -81,27 +105,36 @@ def test_control_link_drop_crashes_the_1_6_5_client_in_its_reconnect_loop(fresh)
     """)
     p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True, cwd=REPO)
+    hung = False
     try:
-        assert p.stdout.readline().strip() == "ready True"
+        first = p.stdout.readline().strip()
+        assert first == "ready True", f"the control client did not start against the mock: {first!r}"
         t0 = fresh.control.world()["now_s"]
         fresh.control.inject("drop_rtde", which="control")
         try:
             out, _ = p.communicate(timeout=20)
         except subprocess.TimeoutExpired:
+            hung = True
             p.kill()
             out, _ = p.communicate()
-            pytest.fail(f"the control client neither crashed nor finished:\n{out[-2000:]}")
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    uploads = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "playing"]
-    assert "Reconnecting" in out
-    assert len(uploads) >= 1, "the client's reconnect loop re-uploads the script"
-    # SIGSEGV in every run so far; any death by a signal is the finding that matters (the agent
-    # must contain the driver in a process of its own), so the exact signal is not asserted.
-    assert p.returncode < 0, f"exit {p.returncode} (expected death by a signal, e.g. SIGSEGV); output:\n{out[-2000:]}"
+    if hung or p.returncode >= 0:
+        # SIGSEGV in every run so far; any death by a signal is the finding that matters (the agent
+        # must contain the driver in a process of its own), so the exact signal is not asserted.
+        how = "hung for 20 s (killed)" if hung else f"exited with code {p.returncode}, not by a signal"
+        pytest.fail(f"ur_rtde {installed} no longer crashes when its control link drops (the client {how}): "
+                    "the supervised driver process (robot/driver.py) may no longer be needed; update this "
+                    "canary and the docs (README 'Robot agent' and 'Mock UR controller', "
+                    "../shared/docs/rtde-mock-protocol.md sections 3.3 and 12.4). Client output:\n"
+                    f"{out[-2000:]}", pytrace=False)
     assert "survived" not in out
+    # how it died, as recorded above: in the reconnect loop, after re-uploading the script
+    uploads = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "playing"]
+    assert "Reconnecting" in out, out[-2000:]
+    assert len(uploads) >= 1, "the client's reconnect loop re-uploads the script"
     # the mock is unharmed
     import rtde_receive
 
