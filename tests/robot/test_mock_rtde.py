@@ -11,6 +11,7 @@ import pytest
 from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur.rawclient import RawRtdeClient
+from schemas.config import RobotConfig
 from tests.conftest import wait_for
 
 pytestmark = pytest.mark.integration
@@ -300,15 +301,32 @@ def test_stop_script_ends_the_program(fresh, recv, ctl):
     assert ctl.moveL(recv.getActualTCPPose(), 0.25, 1.2)
 
 
-def test_watchdog_stops_the_program_when_not_kicked(fresh, recv, ctl):
-    assert ctl.setWatchdog(20.0)
-    for _ in range(10):
+def test_watchdog_stops_the_program_when_not_kicked(fresh, ctl):
+    """The cell's margins: the agent's default minimum rate (4 Hz = 250 ms), kicked at 3x that
+    rate as the agent and WatchdogKicker do, so one scheduling stall of a loaded machine (up to
+    ~170 ms) is tolerated. The kick pacing is the behaviour under test, not a wait."""
+    min_hz = RobotConfig.model_fields["watchdog_min_hz"].default
+    period_s = 1.0 / min_hz
+    assert ctl.setWatchdog(min_hz)
+    t0 = fresh.control.world()["now_s"]
+    t_end = time.monotonic() + 4 * period_s
+    while True:
+        t_kick = time.monotonic()
         assert ctl.kickWatchdog()
-        time.sleep(0.02)
+        if t_kick > t_end:
+            break
+        time.sleep(period_s / 3.0)
+    # kicked for four periods: it never fired
     assert ctl.isProgramRunning()
-    wait_for(lambda: not ctl.isProgramRunning(), 2, what="the watchdog to stop the program")
-    ev = fresh.control.events(types=["watchdog"])
-    assert ev and ev[-1]["missed_s"] > 0.05
+    assert fresh.control.events(since=t0, types=["watchdog"]) == []
+    # no more kicks: it fires, and not before a full period after the last kick
+    wait_for(lambda: not ctl.isProgramRunning(), 4 * period_s + 2.0, what="the watchdog to stop the program")
+    ev = fresh.control.events(since=t0, types=["watchdog"])
+    assert len(ev) == 1, ev
+    assert ev[0]["missed_s"] > period_s
+    assert ev[0]["t_s"] - t_kick > period_s  # same clock: the mock's time.monotonic()
+    stopped = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "stopped"]
+    assert stopped and stopped[-1]["reason"] == "watchdog expired"
 
 
 def test_path_move(fresh, recv, ctl):
