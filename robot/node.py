@@ -24,9 +24,9 @@ confidence, finite poses, the controller's own isPoseWithinSafetyLimits and
 getInverseKinematicsHasSolution, the arm's readiness); after any stop, reset, reconnect during
 motion or restart, the agent never resumes towards its last target: it re-reads the actual pose
 and retreats straight up at reduced speed, or does not move at all. That recovery runs at once —
-in the failing job, after a protective-stop reset, after a restart, or (a program that ended while
-idle, a retreat that had to wait for the controller) in the worker between jobs — never inside a
-job's checks: a rejected delivery moves nothing. When no safe retreat is possible the agent sets
+in the failing job, after a protective-stop reset, after a restart, or (a retreat that had to wait
+for the controller) in the worker between jobs — never inside a job's checks: a rejected delivery
+moves nothing. A control program that ended while idle is restored without any motion. When no safe retreat is possible the agent sets
 `attention` on RobotState and rejects every job until an operator clears it
 (`operator/clear-attention`).
 """
@@ -426,6 +426,10 @@ class RobotAgent:
                 # A retreat is owed (the controller was away when it was due): give the arm the
                 # reconnect time to come back and do it now, before this job starts.
                 self._recover_now(self.cfg.robot.reconnect_timeout_s)
+            try:  # the state loop's reading may be old (this process was stopped, say): a fresh one
+                self._recover_between_jobs(self.arm.state())
+            except ArmError as e:
+                log.debug("state before %s: %s", rec.job_id, e)
             try:
                 self._run_job(rec)
             except JobStopped:
@@ -902,23 +906,24 @@ class RobotAgent:
             log.warning("restoring control failed (%s): restarting the driver", e)
             self.arm.close()
 
-    def _recover_between_jobs(self) -> None:
-        """Idle-time recovery, from the state loop's newest reading (no extra controller round trip):
-        a control program that ended while idle (watchdog, a stop on the pendant) is restored and,
-        since the arm may have stopped anywhere, followed by a slow retreat; an owed retreat is done
-        as soon as the arm is ready."""
-        if self._attention is not None or time.monotonic() < self._next_recovery_s:
+    def _recover_between_jobs(self, st: ArmState | None = None) -> None:
+        """Recovery between jobs, from the state loop's newest reading (or `st`): a control program
+        that ended while idle (watchdog, a stop on the pendant) is restored — no motion: the arm was
+        standing still, and the next job plans from its actual pose — and a retreat that was owed
+        (the controller was away when a failed job wanted it) is done as soon as the arm is ready."""
+        if self._attention is not None or (st is None and time.monotonic() < self._next_recovery_s):
             return
-        st = self._last_state
+        st = st or self._last_state
         if st is None or not st.connected or st.protective_stopped or st.emergency_stopped:
             return
+        self._next_recovery_s = time.monotonic() + 1.0  # a controller that is not ready: look again in 1 s
         if not st.program_running:
-            log.warning("control program not running while idle: restoring it, then a slow retreat")
-            self._needs_retreat = True
-        if self._needs_retreat:
-            self._next_recovery_s = time.monotonic() + 1.0  # a controller that is not ready: look again in 1 s
-            self._recover_now(0.0)
+            log.warning("control program not running while idle (watchdog, pendant stop): restoring it")
+            self._restore_control()
             self._last_state = None  # read again by the state loop before the next look
+        if self._needs_retreat:
+            self._recover_now(0.0)
+            self._last_state = None
 
     def _recover_now(self, wait_s: float) -> str:
         """The owed retreat, now: wait up to `wait_s` for the controller, then `_retreat()`. Returns

@@ -133,18 +133,17 @@ def test_rejected_delivery_moves_nothing_after_a_failed_grasp(tmp_path):
         assert moves(rig) == after_fail
 
 
-def test_program_ended_while_idle_is_recovered_between_jobs(tmp_path):
+def test_program_ended_while_idle_is_restored_between_jobs_without_motion(tmp_path):
     with Rig(tmp_path) as rig:
         rig.arm.program_running = False  # the controller watchdog fired while idle
-        wait_for(lambda: moves(rig), 3, what="restore and retreat while idle")
-        assert any(c.op == "restart_control" for c in rig.arm.commands)
-        rc = rig.cfg.robot
-        assert moves(rig)[0].args[1] == pytest.approx(rc.speed_mps * rc.reduced_speed_factor)
-        n = len(moves(rig))
+        wait_for(lambda: any(c.op == "restart_control" for c in rig.arm.commands), 3, what="restored while idle")
         rig.deliver("d1")
         rig.see(detection(conf=0.1))
         assert rig.wait_terminal("d1")["state"] == "rejected"
-        assert len(moves(rig)) == n
+        assert moves(rig) == []
+        rig.deliver("d2")
+        rig.see()
+        assert rig.wait_terminal("d2")["state"] == "loaded"
 
 
 def test_no_safe_retreat_latches_attention_until_an_operator_clears_it(tmp_path):
