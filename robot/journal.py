@@ -4,6 +4,9 @@ Every state change is committed *before* the agent acts on it (before a motion s
 JobStatus is published), so after a crash or a SIGKILL the journal says what the agent was doing:
 `state` (queued … loaded/failed/rejected), the `step` reached inside picking/loading, the reason and
 the timestamps. Rows are never deleted; `seq` keeps the arrival order of the deliveries.
+
+The `flags` table keeps the agent's own durable state across restarts: `attention` (the arm needs
+an operator; set until an operator clears it, so a crash and restart never forget it).
 """
 
 from __future__ import annotations
@@ -33,6 +36,11 @@ CREATE TABLE IF NOT EXISTS jobs (
     started_ns   INTEGER,
     finished_ns  INTEGER,
     attempts     INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS flags (
+    name         TEXT PRIMARY KEY,
+    value        TEXT NOT NULL,
+    updated_ns   INTEGER NOT NULL
 );
 """
 
@@ -147,6 +155,21 @@ class Journal:
                 raise KeyError(delivery_id)
             r = self._db.execute(f"SELECT {_COLS} FROM jobs WHERE delivery_id = ?", (delivery_id,)).fetchone()
         return _row(r)
+
+    def flag(self, name: str) -> str | None:
+        with self._lock:
+            r = self._db.execute("SELECT value FROM flags WHERE name = ?", (name,)).fetchone()
+        return r[0] if r else None
+
+    def set_flag(self, name: str, value: str | None) -> None:
+        """Set (durably) or, with None, clear a flag."""
+        with self._lock:
+            if value is None:
+                self._db.execute("DELETE FROM flags WHERE name = ?", (name,))
+            else:
+                self._db.execute("INSERT INTO flags (name, value, updated_ns) VALUES (?, ?, ?) ON CONFLICT(name) "
+                                 "DO UPDATE SET value = excluded.value, updated_ns = excluded.updated_ns",
+                                 (name, value, time.time_ns()))
 
     def all(self) -> list[JobRecord]:
         with self._lock:

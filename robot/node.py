@@ -145,6 +145,10 @@ class RobotAgent:
         self.stop()
 
     def start(self) -> None:
+        self._attention = self.journal.flag("attention")
+        if self._attention:
+            log.error("arm needs attention (journaled before the restart): %s; every job is rejected until an "
+                      "operator clears it (%s)", self._attention, keys.operator_key(self.cell_id, CLEAR_ATTENTION))
         # Resolve the journal before any new delivery can be enqueued, so arrival order is kept.
         for rec in self.journal.unfinished():
             if rec.state == JobState.QUEUED:
@@ -389,6 +393,12 @@ class RobotAgent:
             return OperatorReply(cell_id=self.cell_id, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=False,
                                  detail=f"request for cell {req.cell_id!r}; this is {self.cell_id!r}")
         was = self._attention
+        try:
+            self.journal.set_flag("attention", None)
+        except Exception as e:
+            log.error("cannot clear the journaled attention flag: %s", e)
+            return OperatorReply(cell_id=self.cell_id, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=False,
+                                 detail=f"the journal refused the change: {e}")
         self._attention = None
         self._needs_retreat = False
         self.counters["attention_cleared"] += 1
@@ -399,6 +409,10 @@ class RobotAgent:
 
     def _latch_attention(self, reason: str) -> None:
         self._attention = reason
+        try:
+            self.journal.set_flag("attention", reason)  # a restart must not forget it
+        except Exception as e:
+            log.error("cannot journal the attention flag: %s", e)
         self.counters["attention"] += 1
         log.error("arm needs attention: %s; every job is rejected until an operator clears it "
                   "(%s)", reason, keys.operator_key(self.cell_id, CLEAR_ATTENTION))

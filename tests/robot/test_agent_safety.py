@@ -158,6 +158,9 @@ def test_no_safe_retreat_latches_attention_until_an_operator_clears_it(tmp_path)
         assert st0["state"] == "failed" and "needs attention" in st0["reason"] and "no safe retreat" in st0["reason"]
         wait_for(lambda: last_state(rig).attention, 2, what="attention on RobotState")
         assert "no safe retreat" in last_state(rig).attention
+    rig = Rig(tmp_path, cfg=cfg)  # a restart (the service manager's, say) does not forget it
+    with rig:
+        assert "no safe retreat" in last_state(rig).attention
         rig.deliver("d1")
         rig.see()
         st1 = rig.wait_terminal("d1")
