@@ -18,6 +18,7 @@ from schemas import keys
 from schemas.base import now_ns
 from schemas.bus import Bus
 from schemas.cell import DeliveryEvent, JobStatus
+from schemas.config import LimitsConfig
 from schemas.errors import PickcellError
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,8 @@ class DeliveryNotAcknowledged(PickcellError):
 class DeliveryTracker:
     """Follows every JobStatus of one cell; `deliver()` sends an event until it is acknowledged."""
 
-    def __init__(self, bus: Bus, cell_id: str, on_status: Callable[[JobStatus], None] | None = None) -> None:
+    def __init__(self, bus: Bus, cell_id: str, on_status: Callable[[JobStatus], None] | None = None, *,
+                 max_status_bytes: int = LimitsConfig().job_status_bytes) -> None:
         self._bus = bus
         self.cell_id = cell_id
         self._cond = threading.Condition()
@@ -38,7 +40,7 @@ class DeliveryTracker:
         self.history: dict[str, list[JobStatus]] = {}  # delivery_id -> every status, in arrival order
         self._on_status = on_status
         self._events: dict[str, DeliveryEvent] = {}
-        self._sub = bus.subscribe(keys.jobs_wildcard(cell_id), JobStatus, self._status)
+        self._sub = bus.subscribe(keys.jobs_wildcard(cell_id), JobStatus, self._status, max_bytes=max_status_bytes)
 
     def _status(self, st: JobStatus) -> None:
         with self._cond:
