@@ -5,6 +5,11 @@ Only this module imports `zenoh`. Messages are pydantic models sent as JSON
 per key at WARNING, counted in `rejected` (under the subscription's key expression), and dropped; the
 subscriber keeps serving. With `max_bytes`, a payload's size is checked before it is parsed.
 
+Every session built here also caps what zenoh itself reassembles: a message over
+`MAX_MESSAGE_BYTES` is dropped by the transport (`transport.link.rx.max_message_size`), so a
+hostile sender cannot make a receiver buffer a huge payload (zenoh's default allows 1 GiB) before
+`max_bytes` even sees it; the session keeps serving.
+
 Delivery semantics (see ../shared/docs/zenoh-notes.md): `publish(..., reliable=True)` uses
 congestion control BLOCK (job and delivery events must not be dropped under load); the default
 DROP suits latest-wins streams such as detections.
@@ -27,6 +32,9 @@ from schemas.errors import BusError
 log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=BaseModel)
+# The largest message any session of ours reassembles (zenoh's own default: 1 GiB). Well above every
+# `[limits]` default (the largest, a JPEG preview, is 4 MiB); the per-key limits are checked beneath it.
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 QueryHandler = Callable[[str, bytes | None], BaseModel | None]
 
 
@@ -97,9 +105,11 @@ def zenoh_config_json(
     multicast_scouting: bool = False,
     tls: dict[str, Any] | None = None,
     open_timeout_ms: int = 10_000,
+    max_message_bytes: int = MAX_MESSAGE_BYTES,
     extra: dict[str, Any] | None = None,
 ) -> str:
-    """The JSON5 text of a zenoh session config (router, client or peer)."""
+    """The JSON5 text of a zenoh session config (router, client or peer). A received message over
+    `max_message_bytes` is dropped by zenoh before it is reassembled in full."""
     conf: dict[str, Any] = {
         "mode": mode,
         "scouting": {"multicast": {"enabled": multicast_scouting}},
@@ -110,11 +120,12 @@ def zenoh_config_json(
             "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
         },
         "listen": {"endpoints": list(listen)},
+        "transport": {"link": {"rx": {"max_message_size": max_message_bytes}}},
     }
     if mode == "router" or connect == ():
         conf["connect"].pop("timeout_ms")
     if tls:
-        conf["transport"] = {"link": {"tls": tls}}
+        conf["transport"]["link"]["tls"] = tls
     for k, v in (extra or {}).items():
         conf[k] = v
     return json.dumps(conf)
@@ -248,12 +259,13 @@ class ZenohBus:
         def on_query(query: Any) -> None:
             with query:
                 try:
-                    payload = query.payload.to_bytes() if query.payload is not None else None
-                    if max_bytes is not None and payload is not None and len(payload) > max_bytes:
-                        _reject(key, "query", f"payload of {len(payload)} bytes is over the limit of {max_bytes}",
+                    size = len(query.payload) if query.payload is not None else 0
+                    if max_bytes is not None and size > max_bytes:  # refused before the bytes are copied
+                        _reject(key, "query", f"payload of {size} bytes is over the limit of {max_bytes}",
                                 self.rejected, self._warned)
                         query.reply_err(f"query payload over {max_bytes} bytes")
                         return
+                    payload = query.payload.to_bytes() if query.payload is not None else None
                     reply = handler(str(query.parameters), payload)
                 except Exception as e:
                     log.exception("queryable %s failed", key)
