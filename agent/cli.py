@@ -294,6 +294,28 @@ def sim(
                              preview_dir=preview_dir))
 
 
+@app.command()
+def soak(
+    deliveries: Annotated[int, typer.Option(help="Deliveries per cell.")] = 20,
+    seed: Annotated[int, typer.Option(help="Seed of the fault schedule and the delivery poses.")] = 0,
+    cells: Annotated[int, typer.Option(help="Cells, each with its own mock on 127.0.0.x, agents and cell id.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Last stdout line: the run's summary as JSON.")] = False,
+    config: ConfigOpt = None,
+    workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
+    base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
+    fault_rate: Annotated[float, typer.Option(
+        "--fault-rate", help="Share of the deliveries hit by a fault (at least one per kind while <= 55 %).")] = 0.25,
+    faults: Annotated[str | None, typer.Option(
+        help="Comma-separated fault kinds to draw from (default: all of them).")] = None,
+) -> None:
+    """Seeded chaos soak: the simulated cell under a schedule of faults; exit 0 only when the run holds."""
+    from agent.soak import run_soak
+
+    kinds = tuple(k.strip() for k in faults.split(",") if k.strip()) if faults is not None else None
+    raise typer.Exit(run_soak(config, deliveries=deliveries, seed=seed, cells=cells, json_out=json_out,
+                              workdir=workdir, base_host=base_host, fault_rate=fault_rate, kinds=kinds))
+
+
 # ----------------------------------------------------------------------------- robot
 
 

@@ -87,6 +87,12 @@ class Child:
         stop_process(self.proc, timeout_s)
         self._log.close()
 
+    def respawn(self) -> Child:
+        """Stop this process if it still runs, then start the same command again (same log file,
+        appended): an agent restarted after a crash (the soak's SIGKILL faults)."""
+        self.stop()
+        return Child(self.name, self.cmd, self.log_path)
+
 
 @dataclass
 class Cell:
@@ -192,15 +198,10 @@ class Simulation:
         if self.connect:
             endpoints = self.connect
         else:
-            port = free_port()
-            endpoints = [f"tcp/127.0.0.1:{port}"]
-            self.router = Child("router", [*_cli(), "router", "--listen", endpoints[0]], self.workdir / "router.log")
-            deadline = time.monotonic() + 15
-            while not port_open("127.0.0.1", port):
-                if not self.router.alive() or time.monotonic() > deadline:
-                    raise PickcellError(f"the embedded router did not start: {self.router.tail()}")
-                time.sleep(0.05)
+            endpoints = [f"tcp/127.0.0.1:{free_port()}"]
         self.endpoints = endpoints
+        if not self.connect:
+            self.start_router()
         # More cells than cores: fewer frames per second per camera keeps the machine responsive,
         # and a slower controller watchdog tolerates the scheduling delays of an oversubscribed
         # machine (K cells are 4K processes here; on a cell PC each agent has its own cores).
@@ -235,6 +236,21 @@ class Simulation:
                                                          "--connect", self.endpoints[0]], cdir / "robot.log")
             cell.tracker = DeliveryTracker(self.bus, cell.cell_id,
                                            on_status=lambda st, c=cell.cell_id: self.progress.status(c, st))
+
+    def start_router(self, timeout_s: float = 15.0) -> None:
+        """Start the embedded router on `self.endpoints[0]` (again, after `stop_router`) and wait for its port."""
+        port = int(self.endpoints[0].rsplit(":", 1)[1])
+        self.router = Child("router", [*_cli(), "router", "--listen", self.endpoints[0]], self.workdir / "router.log")
+        deadline = time.monotonic() + timeout_s
+        while not port_open("127.0.0.1", port):
+            if not self.router.alive() or time.monotonic() > deadline:
+                raise PickcellError(f"the embedded router did not start: {self.router.tail()}")
+            time.sleep(0.05)
+
+    def stop_router(self) -> None:
+        """Stop the embedded router (SIGTERM): every client loses its link until `start_router`."""
+        if self.router is not None:
+            self.router.stop()
 
     def _calibrate(self, cell: Cell) -> None:
         """Hand the gripper a calibration target (a part of the delivered kind, its top face at the
