@@ -36,17 +36,20 @@ The run **holds** (exit 0) when:
 5. at least 99 % of the deliveries not hit by a fault are loaded;
 6. every agent's memory and open file descriptors stop growing after the first 10 % of the run.
 
-Memory: VmRSS (`/proc/PID/status`, MiB) and the entries of `/proc/PID/fd`, sampled after every
-delivery for the router, and per cell the vision agent, the robot agent, its driver child and the
-mock controller (reported, not judged: a test fixture, not an agent of the cell). A restarted
-process gets a new PID: each agent is judged on the longest run of samples of one process after
-the first 10 % of the deliveries and after that process's own first `PROCESS_WARMUP_DELIVERIES`
-(3) deliveries, with at least `MIN_JUDGED_SAMPLES` (5) samples (else it is reported, not judged). Growth = the least-squares slope of RSS over delivery count × 100
-(MiB per 100 deliveries). It "stops growing" when the slope is ≤ `RSS_SLOPE_MAX_MB_PER_100` (2 MiB
-per 100 deliveries) or the fitted growth over the whole judged window is ≤ `RSS_NOISE_MB`
-(1 MiB: the allocator's own steps, which on a 20-delivery run would read as a large slope), and
-the median fd count of the window's last 5 samples exceeds that of its first 5 by at most
-`FDS_GROWTH_MAX` (2).
+Memory: VmRSS (`/proc/PID/status`, MiB) and the entries of `/proc/PID/fd` — the least of 8 reads
+over ~0.5 s, so that a transient (the renderer's ~80 MiB for 0.1-0.3 s) is not taken for what the
+process keeps — sampled after every delivery for the router, and per cell the vision agent, the
+robot agent, its driver child and the mock controller (reported, not judged: a test fixture, not
+an agent of the cell). A restarted process gets a new PID: each agent is judged on the longest run
+of samples of one process after the first 10 % of the deliveries and after that process's own
+first `PROCESS_WARMUP_DELIVERIES` (3) deliveries. It "stops growing" when
+- its fd count at the end of that window exceeds the count at its start by at most `FDS_GROWTH_MAX`
+  (1), judged over at least `MIN_JUDGED_SAMPLES` (5) samples; and
+- its RSS growth — the least-squares slope of RSS over the delivery count, × 100: MiB per 100
+  deliveries — is at most `RSS_SLOPE_MAX_MB_PER_100` (2), judged over at least `RSS_MIN_SAMPLES`
+  (50) samples. Over fewer, an allocator's warm-up cannot be told from a leak (the vision agent's
+  RSS floor rises in steps of ~15-60 MiB during its first ~10 deliveries, then holds), so a short
+  run reports the RSS figures and judges the fds only.
 
 stdout: a table of the faults and the agents, then with `--json` the summary as the last line:
 `{"deliveries", "loaded", "failed", "rejected", "lost", "doubled", "grasped_twice", "jobs":
@@ -67,7 +70,6 @@ import shutil
 import signal
 import socket
 import sqlite3
-import statistics
 import sys
 import tempfile
 import threading
@@ -130,11 +132,12 @@ MAX_HIT_FRACTION = 0.55  # the coverage floor (every kind once) never hits more 
 LOADED_MIN_FRACTION = 0.99  # of the deliveries no fault hit
 WARMUP_FRACTION = 0.10
 RSS_SLOPE_MAX_MB_PER_100 = 2.0
-RSS_NOISE_MB = 1.0
-FDS_GROWTH_MAX = 2
-MIN_JUDGED_SAMPLES = 5
+RSS_MIN_SAMPLES = 50  # RSS is judged over at least this many deliveries of one process
+FDS_GROWTH_MAX = 1
+MIN_JUDGED_SAMPLES = 5  # fds are judged over at least this many
 READY_TIMEOUT_S = 30.0
 MOCK_MAX_EVENTS = 400
+SAMPLE_READS, SAMPLE_SPACING_S = 8, 0.07
 PROCESS_WARMUP_DELIVERIES = 3  # a (re)started process is judged from its 4th sample on
 STATE_ORDER = {"idle": 0, "queued": 1, "picking": 2, "loading": 3}
 # Sampled and reported, but not part of the verdict: the mock controller is the test's stand-in for
@@ -290,21 +293,22 @@ def growth(samples: list[Sample], deliveries: int) -> dict[str, Any]:
     pids = list(dict.fromkeys(s.pid for s in samples))
     out: dict[str, Any] = {"rss_mb_start": None, "rss_mb_end": None, "rss_growth_mb_per_100": None,
                            "fds_start": None, "fds_end": None, "samples": len(seg), "processes": len(pids),
-                           "judged": False, "grows": False}
+                           "rss_judged": False, "fds_judged": False, "grows": False, "growing": []}
     if not seg:
         return out
-    xs = [float(s.x) for s in seg]
-    k = slope(xs, [s.rss_mb for s in seg])
-    fds_start = int(statistics.median_low([s.fds for s in seg[:5]]))
-    fds_end = int(statistics.median_low([s.fds for s in seg[-5:]]))
+    k = slope([float(s.x) for s in seg], [s.rss_mb for s in seg])
     out.update(rss_mb_start=round(seg[0].rss_mb, 2), rss_mb_end=round(seg[-1].rss_mb, 2),
-               rss_growth_mb_per_100=round(100.0 * k, 3), fds_start=fds_start, fds_end=fds_end,
+               rss_growth_mb_per_100=round(100.0 * k, 3), fds_start=seg[0].fds, fds_end=seg[-1].fds,
                from_delivery=seg[0].x, to_delivery=seg[-1].x)
     if len(seg) >= MIN_JUDGED_SAMPLES:
-        out["judged"] = True
-        fitted_mb = k * (xs[-1] - xs[0])
-        rss_grows = 100.0 * k > RSS_SLOPE_MAX_MB_PER_100 and fitted_mb > RSS_NOISE_MB
-        out["grows"] = bool(rss_grows or fds_end - fds_start > FDS_GROWTH_MAX)
+        out["fds_judged"] = True
+        if seg[-1].fds - seg[0].fds > FDS_GROWTH_MAX:
+            out["growing"].append("fds")
+    if len(seg) >= RSS_MIN_SAMPLES:
+        out["rss_judged"] = True
+        if 100.0 * k > RSS_SLOPE_MAX_MB_PER_100:
+            out["growing"].append("rss")
+    out["grows"] = bool(out["growing"])
     return out
 
 
@@ -398,8 +402,9 @@ def judge(jobs: list[JobView], *, lost: int, doubled: int, grasped_twice: int,
                      f"(< {LOADED_MIN_FRACTION:.0%})")
     for name, g in agents.items():
         if g.get("grows") and g.get("in_verdict", True):
-            v.append(f"{name} keeps growing: RSS {g['rss_growth_mb_per_100']} MiB per 100 deliveries "
-                     f"({g['rss_mb_start']} -> {g['rss_mb_end']} MiB), fds {g['fds_start']} -> {g['fds_end']}")
+            v.append(f"{name} keeps growing ({' and '.join(g.get('growing', []))}): RSS {g['rss_growth_mb_per_100']} "
+                     f"MiB per 100 deliveries ({g['rss_mb_start']} -> {g['rss_mb_end']} MiB over deliveries "
+                     f"{g.get('from_delivery')}-{g.get('to_delivery')}), fds {g['fds_start']} -> {g['fds_end']}")
     return v
 
 
@@ -518,10 +523,21 @@ class Soak:
         return out
 
     def sample_cell(self, cell: Cell, x: int) -> None:
-        for name, pid in self._agents(cell).items():
-            got = read_proc(pid) if pid else None
-            if got is not None:
-                self.samples.setdefault(name, []).append(Sample(x, pid, got[0], got[1]))
+        """One sample per agent: the least RSS and fd count of `SAMPLE_READS` reads over ~0.5 s
+        (the vision agent's renderer allocates ~80 MiB for 0.1-0.3 s when the world changes: a
+        single read would catch those transients, not what the process keeps)."""
+        pids = {name: pid for name, pid in self._agents(cell).items() if pid}
+        best: dict[str, tuple[float, int]] = {}
+        for i in range(SAMPLE_READS):
+            if i:
+                time.sleep(SAMPLE_SPACING_S)  # the spacing of the reads, not a synchronisation
+            for name, pid in pids.items():
+                got = read_proc(pid)
+                if got is not None:
+                    old = best.get(name)
+                    best[name] = got if old is None else (min(old[0], got[0]), min(old[1], got[1]))
+        for name, (rss_mb, fds) in best.items():
+            self.samples.setdefault(name, []).append(Sample(x, pids[name], rss_mb, fds))
 
     def sample_all(self, x: int) -> None:
         for cell in self.sim.cells:
@@ -900,8 +916,8 @@ def summary(soak: Soak, jobs: list[JobView], lost: int, doubled: int, wall_s: fl
         "mock_events": {"total": dict(soak._event_seq), "max_between_polls": soak.max_events_between_polls},
         "seed": soak.seed, "cells": soak.n_cells, "fault_rate": soak.fault_rate,
         "thresholds": {"loaded_min_fraction": LOADED_MIN_FRACTION, "warmup_fraction": WARMUP_FRACTION,
-                       "rss_slope_max_mb_per_100": RSS_SLOPE_MAX_MB_PER_100, "rss_noise_mb": RSS_NOISE_MB,
-                       "fds_growth_max": FDS_GROWTH_MAX},
+                       "rss_slope_max_mb_per_100": RSS_SLOPE_MAX_MB_PER_100, "rss_min_samples": RSS_MIN_SAMPLES,
+                       "fds_growth_max": FDS_GROWTH_MAX, "process_warmup_deliveries": PROCESS_WARMUP_DELIVERIES},
     }
 
 
@@ -915,7 +931,8 @@ def table(out: dict[str, Any]) -> str:
         fds = "-" if g["fds_start"] is None else f"{g['fds_start']}->{g['fds_end']}"
         rows.append(f"{name:<16} {_f(g['rss_mb_start']):>12} {_f(g['rss_mb_end']):>10} "
                     f"{_f(g['rss_growth_mb_per_100']):>10} {fds:>9} {g['processes']:>5}"
-                    + ("" if g["judged"] else "  (not judged: too few samples of one process)")
+                    + ("" if g["fds_judged"] else "  (not judged: too few samples of one process)")
+                    + ("" if g["rss_judged"] or not g["fds_judged"] else f"  (RSS not judged: < {RSS_MIN_SAMPLES} samples)")
                     + ("" if g.get("in_verdict", True) else "  (test fixture: reported, not judged)"))
     rows.append("")
     rows.append(f"deliveries {out['deliveries']}: loaded {out['loaded']}, failed {out['failed']}, rejected "

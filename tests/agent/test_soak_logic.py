@@ -111,7 +111,7 @@ def test_slope_is_the_least_squares_fit():
 
 def test_a_steady_leak_grows():
     g = S.growth(samples([80.0 + 0.05 * i for i in range(101)]), 100)  # 5 MiB per 100 deliveries
-    assert g["judged"] and g["grows"]
+    assert g["rss_judged"] and g["grows"] and g["growing"] == ["rss"]
     assert g["rss_growth_mb_per_100"] == pytest.approx(5.0, abs=1e-6)
     assert g["from_delivery"] == 10  # after the first 10 %
 
@@ -119,27 +119,26 @@ def test_a_steady_leak_grows():
 def test_warm_up_and_one_allocator_step_do_not_count():
     values = [6.0, 60.0, 84.0] + [84.0] * 40 + [84.4] * 58  # start-up, then one 0.4 MiB step
     g = S.growth(samples(values), 100)
-    assert g["judged"] and not g["grows"], g
+    assert g["rss_judged"] and not g["grows"], g
     assert g["rss_mb_start"] == 84.0 and g["rss_mb_end"] == 84.4
+    assert g["rss_growth_mb_per_100"] < S.RSS_SLOPE_MAX_MB_PER_100
 
 
-def test_a_short_run_tolerates_noise_below_a_mib():
-    # 20 deliveries: +0.5 MiB over the judged window is a slope of ~3 MiB/100, yet only noise
-    g = S.growth(samples([6.0] + [84.0 + 0.03 * i for i in range(20)]), 20)
-    assert g["rss_growth_mb_per_100"] > S.RSS_SLOPE_MAX_MB_PER_100
-    assert not g["grows"]
-    # ... but a 19 MiB step in it is not
-    g = S.growth(samples([6.0] + [84.0] * 10 + [103.0] * 10), 20)
-    assert g["grows"]
+def test_a_short_run_judges_fds_not_rss():
+    # 20 deliveries: a 45 MiB allocator step in the window is reported, not judged ...
+    g = S.growth(samples([6.0] + [200.0] * 10 + [245.0] * 10), 20)
+    assert g["fds_judged"] and not g["rss_judged"] and not g["grows"]
+    assert g["rss_growth_mb_per_100"] > 100
+    # ... but two more fds at its end are (a session's shared-memory segments left mapped)
+    ss = [S.Sample(i, 100, 84.0, 25) for i in range(20)] + [S.Sample(20, 100, 103.0, 27)]
+    g = S.growth(ss, 20)
+    assert g["grows"] and g["growing"] == ["fds"] and (g["fds_start"], g["fds_end"]) == (25, 27)
 
 
-def test_growing_fds_grow():
-    ss = [S.Sample(i, 100, 50.0, 20 + i // 10) for i in range(101)]  # one more fd every 10 deliveries
+def test_fds_may_move_by_one():
+    ss = [S.Sample(i, 100, 50.0, 20 + (i > 50)) for i in range(101)]
     g = S.growth(ss, 100)
-    assert g["fds_start"] == 21 and g["fds_end"] == 29  # medians of the window's first and last 5
-    assert g["grows"]
-    ss = [S.Sample(i, 100, 50.0, 20 + (i % 7 == 0)) for i in range(101)]  # a transient fd now and then
-    assert not S.growth(ss, 100)["grows"]
+    assert (g["fds_start"], g["fds_end"]) == (20, 21) and not g["grows"]
 
 
 def test_a_restarted_process_is_judged_on_its_longest_own_run():
@@ -149,14 +148,15 @@ def test_a_restarted_process_is_judged_on_its_longest_own_run():
     assert {s.pid for s in seg} == {2}
     assert seg[0].x == 33  # the new process's own warm-up skipped
     g = S.growth(old + new, 100)
-    assert g["processes"] == 2 and g["grows"]
+    assert g["processes"] == 2 and g["grows"] and g["rss_judged"]
     assert g["rss_growth_mb_per_100"] == pytest.approx(10.0, abs=1e-6)
 
 
 def test_too_few_samples_of_one_process_are_reported_not_judged():
-    ss = [S.Sample(i, 100 + i // 4, 50.0 + i, 20) for i in range(20)]  # a new pid every 4 deliveries
+    ss = [S.Sample(i, 100 + i // 6, 50.0 + i, 20 + i) for i in range(20)]  # a new pid every 6 deliveries
     g = S.growth(ss, 20)
-    assert not g["judged"] and not g["grows"]
+    assert g["samples"] == 3
+    assert not g["fds_judged"] and not g["rss_judged"] and not g["grows"]
     assert S.growth([], 20)["rss_mb_start"] is None
 
 
@@ -220,11 +220,12 @@ def test_99_percent_of_the_deliveries_no_fault_hit_must_load():
 
 
 def test_growing_agents_fail_the_run_but_fixtures_only_report():
-    grows = {"grows": True, "rss_growth_mb_per_100": 19.3, "rss_mb_start": 84.0, "rss_mb_end": 180.0,
-             "fds_start": 25, "fds_end": 35}
+    grows = {"grows": True, "growing": ["fds", "rss"], "rss_growth_mb_per_100": 19.3, "rss_mb_start": 84.0,
+             "rss_mb_end": 180.0, "fds_start": 25, "fds_end": 35, "from_delivery": 50, "to_delivery": 500}
     v = S.judge(clean_run(), lost=0, doubled=0, grasped_twice=0,
                 agents={"robot cell-1": dict(grows), "mock cell-1": {**grows, "in_verdict": False}})
-    assert v == ["robot cell-1 keeps growing: RSS 19.3 MiB per 100 deliveries (84.0 -> 180.0 MiB), fds 25 -> 35"]
+    assert v == ["robot cell-1 keeps growing (fds and rss): RSS 19.3 MiB per 100 deliveries (84.0 -> 180.0 MiB "
+                 "over deliveries 50-500), fds 25 -> 35"]
 
 
 def test_soak_errors_fail_the_run():
