@@ -17,7 +17,7 @@ import numbers
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from schemas.errors import ArmError
@@ -98,9 +98,6 @@ class ArmState:
     def dout(self, bit: int) -> bool:
         return bool((self.digital_out_bits >> bit) & 1)
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ArmState:
         d = dict(d)
@@ -108,6 +105,15 @@ class ArmState:
             if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+
+@dataclass(frozen=True)
+class Readiness:
+    """What the agent checks right before a job's first motion, read in one round trip."""
+
+    state: ArmState
+    remote: bool
+    targets: tuple[tuple[bool, bool], ...] = ()  # per pose: (within safety limits, IK solution)
 
 
 class Arm(Protocol):
@@ -133,6 +139,10 @@ class Arm(Protocol):
         ...
 
     def in_remote_control(self) -> bool: ...
+
+    def readiness(self, poses: Sequence[Sequence[float]] = ()) -> Readiness:
+        """One round trip before a motion: the state, remote control, and `check_targets(poses)`."""
+        ...
 
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
         """Start an asynchronous moveL; raise `ArmError` if the controller refused it."""
@@ -305,6 +315,14 @@ class SimArm:
     def in_remote_control(self) -> bool:
         self._need()
         return self.remote
+
+    def readiness(self, poses: Sequence[Sequence[float]] = ()) -> Readiness:
+        targets = self.check_targets(poses) if poses else []
+        st = self.state()
+        if not st.connected:
+            raise ArmConnectionLost("sim arm: not connected")
+        self._log("readiness", len(poses))
+        return Readiness(state=st, remote=self.in_remote_control(), targets=tuple(targets))
 
     # -- motion
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:

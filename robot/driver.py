@@ -34,7 +34,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from robot.arm import ArmConnectionLost, ArmState, checked_target
+from robot.arm import ArmConnectionLost, ArmState, Readiness, checked_target
 from schemas.errors import ArmError
 
 log = logging.getLogger(__name__)
@@ -182,6 +182,10 @@ class _Driver:
 
     def op_remote(self) -> bool:
         return bool(self.dash.isInRemoteControl())
+
+    def op_readiness(self, poses: list[list[float]]) -> dict:
+        """state + remote + check_targets in one request (the agent's last look before a motion)."""
+        return {"state": self.op_state(), "remote": self.op_remote(), "targets": self.op_check_targets(poses)}
 
     # -- commands
     def op_move_l(self, pose: list[float], speed_mps: float, accel_mps2: float) -> bool:
@@ -416,6 +420,15 @@ class UrDriverArm:
 
     def in_remote_control(self) -> bool:
         return bool(self._call("remote"))
+
+    def readiness(self, poses: Sequence[Sequence[float]] = ()) -> Readiness:
+        checked = [checked_target("readiness", p, pose_name=f"poses[{i}]") for i, p in enumerate(poses)]
+        res = self._call("readiness", {"poses": checked})
+        st = ArmState.from_dict({**res["state"], "stamp_s": time.monotonic()})
+        if not st.connected:
+            raise self._lost("RTDE link lost")
+        return Readiness(state=st, remote=bool(res["remote"]),
+                         targets=tuple((bool(a), bool(b)) for a, b in res["targets"]))
 
     def move_linear(self, pose: Sequence[float], speed_mps: float, accel_mps2: float) -> None:
         target = checked_target("move_linear", pose, speed_mps=speed_mps, accel_mps2=accel_mps2)

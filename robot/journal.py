@@ -112,14 +112,17 @@ class Journal:
             r = self._db.execute(f"SELECT {_COLS} FROM jobs WHERE delivery_id = ?", (delivery_id,)).fetchone()
         return _row(r) if r else None
 
-    def create(self, delivery_id: str, label: str | None, delivery_ns: int) -> tuple[JobRecord, bool]:
-        """Insert a queued job unless the delivery is known; return (the row, whether it is new)."""
+    def create(self, delivery_id: str, label: str | None, delivery_ns: int, *, state: JobState = JobState.QUEUED,
+               reason: str | None = None) -> tuple[JobRecord, bool]:
+        """Insert a job (queued, or already rejected with `reason`: one commit) unless the delivery is
+        known; return (the row, whether it is new)."""
         t = time.time_ns()
+        finished = t if state.terminal else None
         with self._lock:
             cur = self._db.execute(
-                "INSERT OR IGNORE INTO jobs (delivery_id, job_id, label, state, delivery_ns, created_ns, updated_ns) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (delivery_id, job_id_for(delivery_id), label, JobState.QUEUED.value, delivery_ns, t, t))
+                "INSERT OR IGNORE INTO jobs (delivery_id, job_id, label, state, reason, delivery_ns, created_ns, "
+                "updated_ns, finished_ns) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (delivery_id, job_id_for(delivery_id), label, state.value, reason, delivery_ns, t, t, finished))
             created = cur.rowcount == 1
             r = self._db.execute(f"SELECT {_COLS} FROM jobs WHERE delivery_id = ?", (delivery_id,)).fetchone()
         return _row(r), created

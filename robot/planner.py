@@ -43,10 +43,6 @@ class GraspPlan:
     settled: bool
     frame_stamp_ns: int
 
-    @property
-    def T_base_grasp(self) -> np.ndarray:
-        return frames.pose_to_T(self.grasp_pose)
-
 
 def wrap_angle_rad(a: float) -> float:
     """Wrap to [-pi, pi)."""
@@ -136,28 +132,6 @@ def plan_grasp(det: Detection, frame: DetectionFrame, cfg: CellConfig,
 
 def in_zone(p_base_m: Sequence[float] | np.ndarray, pick: PickConfig) -> bool:
     return all(lo <= float(v) <= hi for v, lo, hi in zip(p_base_m, pick.zone_min_m, pick.zone_max_m, strict=True))
-
-
-def check_plan(plan: GraspPlan, now_ns: int, pick: PickConfig) -> str | None:
-    """The first reason not to pick, or None. Pure: the controller checks come separately."""
-    for name, pose in (("grasp", plan.grasp_pose), ("approach", plan.approach_pose)):
-        if len(pose) != 6 or not all(math.isfinite(float(v)) for v in pose):
-            return f"non-finite {name} pose {list(pose)}: not moving to it"
-    if not math.isfinite(plan.confidence):
-        return f"non-finite confidence {plan.confidence}"
-    if plan.confidence < pick.min_confidence:
-        return f"low confidence: {plan.confidence:.2f} < min_confidence {pick.min_confidence:.2f}"
-    if not plan.settled:
-        return "unsettled detection: the part is still moving or the filter has not converged"
-    age_s = (now_ns - plan.frame_stamp_ns) / 1e9
-    if age_s > pick.max_detection_age_s:
-        return f"stale detection: {age_s:.2f} s old > max_detection_age_s {pick.max_detection_age_s:.2f}"
-    grasp = plan.grasp_pose[:3]
-    if not in_zone(grasp, pick):
-        xyz = ", ".join(f"{v:.3f}" for v in grasp)
-        return (f"outside pick zone: grasp at [{xyz}] m is not within zone_min_m {list(pick.zone_min_m)} "
-                f"… zone_max_m {list(pick.zone_max_m)}")
-    return None
 
 
 def grasp_point_base_m(det: Detection, frame_id: str, cfg: CellConfig) -> np.ndarray:

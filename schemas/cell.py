@@ -57,3 +57,6 @@ class JobStatus(Message):
     grasp_pose_base: tuple[float, float, float, float, float, float] | None = None  # [x,y,z,rx,ry,rz]
     cycle_s: float | None = None
     step: str | None = None
+    # On the terminal status of a job that moved: delivery -> first motion command, by part, in ms
+    # (queue, detection, checks, journal, command, total), measured by the robot agent.
+    latency_ms: dict[str, float] | None = None

@@ -137,13 +137,17 @@ def test_rejections_move_nothing(tmp_path, kind, needle):
 
 def test_controller_safety_rejection(tmp_path):
     with Rig(tmp_path) as rig:
-        rig.agent._check_mill_poses()  # mill poses first (their own check_targets call)
-        rig.arm.reject_safety = {1}  # the grasp pose
-        rig.deliver("d1")
+        rig.deliver("d0")
         rig.see()
+        assert rig.wait_terminal("d0")["state"] == "loaded"  # mill poses checked (once per connection)
+        rig.world.part_in_vise = False
+        n_moves = len(rig.arm.moves())
+        rig.arm.reject_safety = {1}  # the grasp pose: the second of the poses not answered yet
+        rig.deliver("d1")
+        rig.see(detection(x=0.06))  # a pose the controller has not been asked about
         st = rig.wait_terminal("d1")
-        assert st["state"] == "rejected" and "safety limits" in st["reason"]
-        assert rig.arm.moves() == []
+        assert st["state"] == "rejected" and "grasp pose" in st["reason"] and "safety limits" in st["reason"], st
+        assert len(rig.arm.moves()) == n_moves
 
 
 def test_arm_not_ready_rejects(tmp_path):

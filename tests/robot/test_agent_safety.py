@@ -103,10 +103,10 @@ def test_deliveries_beyond_max_queued_are_rejected_queue_full_and_acknowledged(t
 
 def test_repeated_copies_waiting_for_intake_are_coalesced(tmp_path):
     with Rig(tmp_path) as rig:
-        rig.agent._on_delivery(DeliveryEvent(cell_id=CELL, stamp_ns=now_ns(), delivery_id="dup"))
+        rig.agent.intake.offer(DeliveryEvent(cell_id=CELL, stamp_ns=now_ns(), delivery_id="dup"))
         before = rig.agent.counters["coalesced_deliveries"]
         for _ in range(50):
-            rig.agent._on_delivery(DeliveryEvent(cell_id=CELL, stamp_ns=now_ns(), delivery_id="dup"))
+            rig.agent.intake.offer(DeliveryEvent(cell_id=CELL, stamp_ns=now_ns(), delivery_id="dup"))
         wait_for(lambda: rig.states("dup"), 2, what="acknowledged")
         assert len(rig.journal.all()) == 1
         assert rig.agent.counters["coalesced_deliveries"] + rig.agent.counters["duplicate_deliveries"] >= 50 + before

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from robot import frames, planner
+from robot.checks import Pick, Refusal, check_pick
 from schemas.config import load_config, parse_config
 from schemas.vision import Detection, DetectionFrame, PixelBox
 from tests.conftest import EXAMPLE_CONFIG
@@ -98,17 +99,20 @@ def test_checks_give_a_reason(kw, now_offset_s, needle):
     cfg = load_config(EXAMPLE_CONFIG)
     d = det(**kw)
     f = frame(d)
-    plan = planner.plan_grasp(d, f, cfg, (0.3, 0, 0.3, math.pi, 0, 0))
-    reason = planner.check_plan(plan, f.stamp_ns + int(now_offset_s * 1e9), cfg.pick)
-    assert reason is not None and needle in reason
+    got = check_pick(f, None, 0, f.stamp_ns + int(now_offset_s * 1e9), (0.3, 0, 0.3, math.pi, 0, 0), cfg)
+    assert isinstance(got, Refusal) and needle in got.reason
+    assert got.final == (needle == "outside pick zone")  # the others may change with the next frame
 
 
 def test_good_detection_passes():
     cfg = load_config(EXAMPLE_CONFIG)
     d = det()
     f = frame(d)
-    plan = planner.plan_grasp(d, f, cfg, (0.3, 0, 0.3, math.pi, 0, 0))
-    assert planner.check_plan(plan, f.stamp_ns + int(0.1e9), cfg.pick) is None
+    got = check_pick(f, "red-puck", f.stamp_ns, f.stamp_ns + int(0.1e9), (0.3, 0, 0.3, math.pi, 0, 0), cfg)
+    assert isinstance(got, Pick) and got.detection is d
+    assert got.plan.grasp_pose == planner.plan_grasp(d, f, cfg, (0.3, 0, 0.3, math.pi, 0, 0)).grasp_pose
+    assert check_pick(f, "red-puck", f.stamp_ns + 1, f.stamp_ns, (0.3, 0, 0.3, math.pi, 0, 0), cfg).reason == \
+        "no detection of red-puck newer than the delivery"
 
 
 def test_unknown_label_and_selection():
