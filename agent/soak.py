@@ -178,14 +178,21 @@ def _draw_params(kind: str, at: str, rng: random.Random) -> dict[str, float]:
     return p
 
 
+def fault_slots(deliveries: int) -> range:
+    """The deliveries a fault may hit: never the first (a clean start), never the last 10 % (the
+    run must see what each fault leaves behind: the next deliveries, the agents' memory and fds)."""
+    return range(1, deliveries - max(1, math.ceil(WARMUP_FRACTION * deliveries)))
+
+
 def hit_count(deliveries: int, kinds: int, rate: float) -> int:
     """How many deliveries a run hits: `rate` of them, but at least one per kind while that stays
-    within `MAX_HIT_FRACTION` of the run; never the first delivery."""
-    if deliveries <= 1 or kinds == 0 or rate <= 0:
+    within `MAX_HIT_FRACTION` of the run; only `fault_slots`."""
+    slots = len(fault_slots(deliveries))
+    if slots <= 0 or kinds == 0 or rate <= 0:
         return 0
     n = math.floor(rate * deliveries + 0.5)
     n = max(n, min(kinds, math.floor(MAX_HIT_FRACTION * deliveries)))
-    return min(n, deliveries - 1)
+    return min(n, slots)
 
 
 def schedule(seed: int, deliveries: int, kinds: tuple[str, ...] | list[str] = FAULT_KINDS,
@@ -193,8 +200,8 @@ def schedule(seed: int, deliveries: int, kinds: tuple[str, ...] | list[str] = FA
     """The faults of one cell's run, sorted by delivery: deterministic for (seed, cell_index).
 
     The kinds are shuffled, each once, before random extras, so a run covers every kind as soon
-    as it hits at least as many deliveries as there are kinds (`hit_count`). The first delivery
-    is never hit (a clean start); at most one fault per delivery.
+    as it hits at least as many deliveries as there are kinds (`hit_count`). Neither the first
+    delivery nor the last 10 % are hit (`fault_slots`); at most one fault per delivery.
     """
     unknown = [k for k in kinds if k not in TRIGGERS]
     if unknown:
@@ -207,7 +214,7 @@ def schedule(seed: int, deliveries: int, kinds: tuple[str, ...] | list[str] = FA
     rng.shuffle(order)
     picks = order[:n_hit] + [rng.choice(order) for _ in range(n_hit - len(order))]
     rng.shuffle(picks)
-    where = sorted(rng.sample(range(1, deliveries), n_hit))
+    where = sorted(rng.sample(fault_slots(deliveries), n_hit))
     out = []
     for idx, kind in zip(where, picks, strict=True):
         at = rng.choice(TRIGGERS[kind])

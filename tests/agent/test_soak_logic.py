@@ -27,6 +27,7 @@ def test_a_20_delivery_run_hits_every_kind_exactly_once():
         faults = S.schedule(seed, 20)
         assert len(faults) == len(S.FAULT_KINDS) == 11
         assert Counter(f.kind for f in faults) == Counter(S.FAULT_KINDS)
+        assert all(1 <= f.delivery <= 17 for f in faults)  # the last two deliveries see the aftermath
 
 
 def test_a_500_delivery_run_hits_a_quarter_covering_every_kind():
@@ -35,7 +36,7 @@ def test_a_500_delivery_run_hits_a_quarter_covering_every_kind():
     assert set(f.kind for f in faults) == set(S.FAULT_KINDS)
     idx = [f.delivery for f in faults]
     assert idx == sorted(set(idx)), "one fault per delivery, in order"
-    assert min(idx) >= 1 and max(idx) <= 499, "never the first delivery"
+    assert min(idx) >= 1 and max(idx) < 450, "never the first delivery, nor the last 10 %"
     for f in faults:
         assert f.at in S.TRIGGERS[f.kind]
         assert 0.0 <= f.params["delay_s"] <= 0.8
@@ -51,12 +52,14 @@ def test_a_500_delivery_run_hits_a_quarter_covering_every_kind():
 
 @pytest.mark.parametrize(("n", "kinds", "rate", "expected"), [
     (1, 11, 0.25, 0),  # nothing to hit but the first delivery
+    (2, 11, 0.25, 0),  # ... and the last
+    (3, 11, 0.5, 1),
     (20, 11, 0.0, 0),  # no faults asked for
     (20, 11, 0.25, 11),  # the coverage floor: every kind once (11 <= 55 % of 20)
     (10, 11, 0.25, 5),  # the floor is capped at 55 % of the run
     (500, 11, 0.25, 125),
     (20, 2, 0.25, 5),
-    (20, 11, 1.0, 19),  # everything but the first delivery
+    (20, 11, 1.0, 17),  # everything but the first delivery and the last two
     (20, 0, 0.5, 0),
 ])
 def test_hit_count(n, kinds, rate, expected):
