@@ -35,12 +35,14 @@ from schemas.config import load_config
 from schemas.errors import PickcellError
 from schemas.procs import free_port, port_open, stop_process
 from schemas.robot import RobotState
+from schemas.stats import percentile, summary
 from schemas.vision import Detection, DetectionFrame, PixelBox
 
 log = logging.getLogger(__name__)
 
 BENCH_HOST = "127.0.43.1"
-TARGET_P99_S = 0.050
+TARGET_P99_S = 0.020
+BREAKDOWN = ("queue", "detection", "checks", "journal", "command", "total")
 
 
 def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001
@@ -61,10 +63,6 @@ def _dashboard(host: str, line: str) -> str:
         f.write((line + "\n").encode())
         f.flush()
         return f.readline().decode().strip()
-
-
-def _pct(xs: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
 def _bench_config_text(src: Path | None, host: str, journal: Path) -> str:
@@ -172,6 +170,7 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
 
             threading.Thread(target=feed, name="bench-camera", daemon=True).start()
             latencies_s: list[float] = []
+            parts_ms: list[dict[str, float]] = []  # the agent's own breakdown, from each terminal JobStatus
             failed: list[str] = []
             for i in range(deliveries + 1):  # the first one warms up (driver start, mill pose checks)
                 did = f"bench-{i:03d}"
@@ -196,6 +195,7 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
                     continue
                 if i > 0:
                     latencies_s.append(moves[0]["t_s"] - t_pub)
+                    parts_ms.append(statuses[did].latency_ms or {})
             stop_feed.set()
             baseline_s = bare_zenoh_baseline(endpoint)
     finally:
@@ -207,14 +207,15 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
     ms = 1e3
     res = {
         "deliveries": deliveries, "loaded": len(latencies_s), "failed": failed,
-        "first_motion_ms": {"p50": ms * _pct(latencies_s, 50), "p99": ms * _pct(latencies_s, 99),
+        "first_motion_ms": {"p50": ms * percentile(latencies_s, 50), "p99": ms * percentile(latencies_s, 99),
                             "max": ms * max(latencies_s, default=float("nan"))},
-        "baseline_zenoh_put_to_callback_ms": {"p50": ms * _pct(baseline_s, 50), "p99": ms * _pct(baseline_s, 99),
-                                              "n": len(baseline_s)},
+        "baseline_zenoh_put_to_callback_ms": {"p50": ms * percentile(baseline_s, 50),
+                                              "p99": ms * percentile(baseline_s, 99), "n": len(baseline_s)},
+        "breakdown_ms": {part: summary([p[part] for p in parts_ms if part in p]) for part in BREAKDOWN},
         "target_p99_ms": ms * TARGET_P99_S,
         "measured_at": "mock move_start event (controller side) vs publish time, same host monotonic clock",
     }
-    ok = bool(latencies_s) and not failed and _pct(latencies_s, 99) <= TARGET_P99_S
+    ok = bool(latencies_s) and not failed and percentile(latencies_s, 99) <= TARGET_P99_S
     if not failed:
         import shutil
 
@@ -229,6 +230,9 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
               f"target p99 <= {res['target_p99_ms']:.0f} ms: {'PASS' if ok else 'FAIL'}")
         print(f"baseline, bare zenoh put -> callback through the same router ({bl['n']} msgs): "  # noqa: T201
               f"p50 {bl['p50']:.2f} ms   p99 {bl['p99']:.2f} ms")
+        print("the agent's own breakdown (delivery callback -> first move command returned):")  # noqa: T201
+        for part, s in res["breakdown_ms"].items():
+            print(f"  {part:<10} p50 {s['p50']:6.2f} ms   p99 {s['p99']:6.2f} ms")  # noqa: T201
         for f in failed:
             print(f"  failed: {f}")  # noqa: T201
     return 0 if ok else 1
