@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from schemas.bus import open_session, zenoh_config_json
+from schemas.config import MAX_MESSAGE_BYTES
 from schemas.errors import ConfigError
 from schemas.keys import ROOT, _chunk
 
@@ -214,7 +215,10 @@ def _router_conf(listen: Sequence[str], connect: Sequence[str], certs_dir: Path,
         # No multicast scouting and no gossip: every link is explicit (agents connect to this
         # router, this router connects to the plant router), so no peer can route around the ACL.
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tls": _tls_block(certs_dir, with_connect=bool(connect))}},
+        # A message over MAX_MESSAGE_BYTES is dropped before it is reassembled (zenoh's default, 1 GiB,
+        # lets one hostile client make the router buffer it all).
+        "transport": {"link": {"tls": _tls_block(certs_dir, with_connect=bool(connect)),
+                               "rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
         "access_control": acl.conf(),
     }
     if connect:  # fast reconnect to the plant router after it restarts (zenoh-notes §2)

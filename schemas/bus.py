@@ -27,6 +27,7 @@ from typing import Any, Protocol, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from schemas.config import MAX_MESSAGE_BYTES
 from schemas.errors import BusError
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,6 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=BaseModel)
 # The largest message any session of ours reassembles (zenoh's own default: 1 GiB). Well above every
 # `[limits]` default (the largest, a JPEG preview, is 4 MiB); the per-key limits are checked beneath it.
-MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 QueryHandler = Callable[[str, bytes | None], BaseModel | None]
 
 

@@ -414,6 +414,9 @@ class SimConfig(Section):
 # ----------------------------------------------------------------------------- bus
 
 
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024  # zenoh drops a message over this before reassembling it (schemas.bus)
+
+
 class LimitsConfig(Section):
     """What a receiver accepts, checked before a payload is parsed (bytes), then after (counts).
 
@@ -422,13 +425,13 @@ class LimitsConfig(Section):
     ~1-3 KB; a DeliveryEvent ~200 B).
     """
 
-    detection_frame_bytes: int = Field(default=256 * 1024, ge=1024)
+    detection_frame_bytes: int = Field(default=256 * 1024, ge=1024, le=MAX_MESSAGE_BYTES)
     max_detections: int = Field(default=64, ge=1)
-    delivery_event_bytes: int = Field(default=4 * 1024, ge=256)
-    job_status_bytes: int = Field(default=16 * 1024, ge=1024)
-    robot_state_bytes: int = Field(default=8 * 1024, ge=1024)
-    preview_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)  # one JPEG preview
-    query_bytes: int = Field(default=4 * 1024, ge=256)  # the payload of a query to a queryable
+    delivery_event_bytes: int = Field(default=4 * 1024, ge=256, le=MAX_MESSAGE_BYTES)
+    job_status_bytes: int = Field(default=16 * 1024, ge=1024, le=MAX_MESSAGE_BYTES)
+    robot_state_bytes: int = Field(default=8 * 1024, ge=1024, le=MAX_MESSAGE_BYTES)
+    preview_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, le=MAX_MESSAGE_BYTES)  # one JPEG preview
+    query_bytes: int = Field(default=4 * 1024, ge=256, le=MAX_MESSAGE_BYTES)  # the payload of a query to a queryable
 
 
 class TlsConfig(Section):
