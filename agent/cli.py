@@ -273,6 +273,22 @@ def deliver(
                                  timeout_s=timeout_s, tls_dir=tls, identity=identity))
 
 
+@app.command("clear-attention")
+def clear_attention(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    note: Annotated[str | None, typer.Option(help="What the operator did (logged by the agent).")] = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", help="Seconds to wait for the robot agent.")] = 5.0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Tell the robot agent the arm is clear after it found no safe retreat (RobotState attention)."""
+    from agent.attention import run_clear_attention
+
+    raise typer.Exit(run_clear_attention(config, connect=connect or [], note=note, timeout_s=timeout_s, tls_dir=tls,
+                                         identity=identity))
+
+
 @app.command()
 def sim(
     config: ConfigOpt = None,
