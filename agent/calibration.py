@@ -15,8 +15,6 @@ import csv
 import json
 import logging
 import math
-import os
-import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.config import parse_config, read_config_text
+from schemas.config_edit import edit_config, table
 from schemas.errors import ConfigError, ImageError, PickcellError
 
 log = logging.getLogger(__name__)
@@ -41,44 +39,6 @@ class CalibrationError(PickcellError):
 
 
 # ----------------------------------------------------------------------------- config editing
-
-
-def _load_toml(config_path: Path | None) -> tuple[Path, Any]:
-    import tomlkit
-
-    if config_path is None:
-        raise ConfigError("--config PATH is required: the calibration is written into that file")
-    p = Path(config_path)
-    text = read_config_text(p)
-    try:
-        doc = tomlkit.parse(text)
-    except tomlkit.exceptions.ParseError as e:
-        raise ConfigError(f"config {p} is not valid TOML: {e}") from None
-    parse_config(doc.unwrap(), str(p))  # refuse to edit a config that is already invalid
-    return p, doc
-
-
-def _write_toml(path: Path, doc: Any) -> None:
-    import tomlkit
-
-    parse_config(doc.unwrap(), str(path))  # never write a config that would not load
-    text = tomlkit.dumps(doc)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise ConfigError(f"cannot write config {path}: {e.strerror or e}") from None
-
-
-def _table(doc: Any, name: str) -> Any:
-    import tomlkit
-
-    if name not in doc:
-        doc[name] = tomlkit.table()
-    return doc[name]
 
 
 # ----------------------------------------------------------------------------- linear (eq. 2)
@@ -168,17 +128,17 @@ def write_axis_calibration(config_path: Path | None, axis: str, k: float, d: flo
     """Set `[calibration] <axis> = { k = ..., d = ... }` in the config, keeping everything else."""
     import tomlkit
 
-    path, doc = _load_toml(config_path)
-    table = _table(doc, "calibration")
-    if axis in table and hasattr(table[axis], "__setitem__"):
-        table[axis]["k"] = k  # update in place: an inline table stays inline, a [calibration.x] stays
-        table[axis]["d"] = d
-    else:
-        entry = tomlkit.inline_table()
-        entry.update({"k": k, "d": d})
-        table[axis] = entry
-    _write_toml(path, doc)
-    return path
+    def edit(doc: Any) -> None:
+        cal = table(doc, "calibration")
+        if axis in cal and hasattr(cal[axis], "__setitem__"):
+            cal[axis]["k"] = k  # update in place: an inline table stays inline, a [calibration.x] stays
+            cal[axis]["d"] = d
+        else:
+            entry = tomlkit.inline_table()
+            entry.update({"k": k, "d": d})
+            cal[axis] = entry
+
+    return edit_config(config_path, edit)
 
 
 def plot_linear(true_m: np.ndarray, measured_m: np.ndarray, fit: LinearFit, axis: str, path: Path) -> Path:
@@ -347,16 +307,16 @@ def write_camera_calibration(config_path: Path | None, cal: CameraCalibration) -
     """Set fx, fy, cx, cy, dist, width, height in `[camera]`, keeping everything else."""
     import tomlkit
 
-    path, doc = _load_toml(config_path)
-    camera = _table(doc, "camera")
-    for key, value in (("width", cal.width), ("height", cal.height), ("fx", round(cal.fx, 4)),
-                       ("fy", round(cal.fy, 4)), ("cx", round(cal.cx, 4)), ("cy", round(cal.cy, 4))):
-        camera[key] = value
-    dist = tomlkit.array()
-    dist.extend(round(x, 8) for x in cal.dist)
-    camera["dist"] = dist
-    _write_toml(path, doc)
-    return path
+    def edit(doc: Any) -> None:
+        camera = table(doc, "camera")
+        for key, value in (("width", cal.width), ("height", cal.height), ("fx", round(cal.fx, 4)),
+                           ("fy", round(cal.fy, 4)), ("cx", round(cal.cx, 4)), ("cy", round(cal.cy, 4))):
+            camera[key] = value
+        dist = tomlkit.array()
+        dist.extend(round(x, 8) for x in cal.dist)
+        camera["dist"] = dist
+
+    return edit_config(config_path, edit)
 
 
 def run_calibrate_camera(images: Sequence[Path], board: str, square_m: float,

@@ -21,10 +21,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from robot import frames, planner
+from schemas.config_edit import edit_config, table
 
 log = logging.getLogger(__name__)
 
@@ -153,24 +155,23 @@ def target_in_base(tcp_pose: Sequence[float], target_offset_m: Sequence[float]) 
 
 
 def write_handeye(config_path: str | Path, result: HandEyeResult, *, calibration_id: str, passed: bool) -> None:
-    """Write the result into the config's [handeye] table, keeping the file's comments (tomlkit)."""
+    """Write the result into the config's [handeye] table: comments kept, the result validated as a
+    config (a T_base_camera that is not a rigid transform is refused), replaced atomically."""
     import tomlkit
 
-    p = Path(config_path)
-    doc = tomlkit.parse(p.read_text(encoding="utf-8"))
-    if "handeye" not in doc:
-        doc["handeye"] = tomlkit.table()
-    he = doc["handeye"]
-    if passed:
-        rows = tomlkit.array()
-        for row in result.T_base_camera.tolist():
-            rows.append([round(float(v), 9) for v in row])
-        he["T_base_camera"] = rows
-    he["calibration_id"] = calibration_id
-    he["calibration_status"] = "passed" if passed else "failed"
-    he["residual_rms_m"] = round(result.rms_m, 9)
-    he["residual_rot_rad"] = round(result.rot_spread_rad, 9)
-    p.write_text(tomlkit.dumps(doc), encoding="utf-8")
+    def edit(doc: Any) -> None:
+        he = table(doc, "handeye")
+        if passed:
+            rows = tomlkit.array()
+            for row in result.T_base_camera.tolist():
+                rows.append([round(float(v), 9) for v in row])
+            he["T_base_camera"] = rows
+        he["calibration_id"] = calibration_id
+        he["calibration_status"] = "passed" if passed else "failed"
+        he["residual_rms_m"] = round(result.rms_m, 9)
+        he["residual_rot_rad"] = round(result.rot_spread_rad, 9)
+
+    edit_config(config_path, edit)
 
 
 # ----------------------------------------------------------------------------- the command

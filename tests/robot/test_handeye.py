@@ -108,3 +108,22 @@ def test_write_back_keeps_comments(tmp_path):
     cfg = load_config(path)
     assert cfg.handeye.calibration_status == "failed"
     np.testing.assert_allclose(np.asarray(cfg.handeye.T_base_camera), T_TRUE, atol=1e-8)  # old transform kept
+
+
+@pytest.mark.parametrize("bad", ["not a rotation", "nan"])
+def test_write_back_refuses_an_invalid_transform_and_leaves_the_file(tmp_path, bad):
+    from schemas.errors import ConfigError
+
+    path = tmp_path / "cell.toml"
+    path.write_text(EXAMPLE_CONFIG.read_text())
+    before = path.read_text()
+    T = np.eye(4)
+    if bad == "nan":
+        T[0, 3] = math.nan
+    else:
+        T[:3, :3] *= 2.0  # a scaled matrix: no rigid transform
+    res = handeye.HandEyeResult(T_base_camera=T, residuals_m=[0.0], rms_m=0.0, max_m=0.0)
+    with pytest.raises(ConfigError, match="T_base_camera"):
+        handeye.write_handeye(path, res, calibration_id="he-bad", passed=True)
+    assert path.read_text() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["cell.toml"]  # no temporary file left behind
