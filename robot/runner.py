@@ -122,9 +122,12 @@ class JobRunner:
                 self.latency.mark(did, "command")
                 self.pictures.keep(rec.job_id)  # after the command: nothing slow before it
 
-        self.motion.on_command = on_command
         try:
-            rec = self._program(rec, go)
+            self.motion.on_command = on_command
+            try:
+                rec = self._program(rec, go)
+            finally:
+                self.motion.on_command = lambda: None  # a recovery's moves are no first command
             self.board.set(rec, JobState.LOADED, step="done", latency_ms=self.latency.breakdown_ms(did))
         except ProtectiveStop as e:
             self._fail(rec, f"protective stop during {self.step}: {e}")
@@ -143,8 +146,6 @@ class JobRunner:
             self.motion.halt()
             self._fail(rec, f"{e} (during {self.step})")
             self.recovery.now(self.cfg.robot.reconnect_timeout_s)
-        finally:
-            self.motion.on_command = lambda: None
 
     def _fail(self, rec: JobRecord, reason: str) -> None:
         current = self.board.journal.get(rec.delivery_id) or rec
