@@ -125,7 +125,7 @@ def run_deliver(config_path: object, delivery_id: str, *, label: str | None, con
 
     cfg = load_config(config_path)  # type: ignore[arg-type]
     with open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:  # type: ignore[arg-type]
-        tracker = DeliveryTracker(bus, cfg.cell.id)
+        tracker = DeliveryTracker(bus, cfg.cell.id, max_status_bytes=cfg.limits.job_status_bytes)
         try:
             st = tracker.deliver(delivery_id, label=label, amr_id="amr-cli", timeout_s=timeout_s)
             print(st.model_dump_json(), flush=True)  # noqa: T201 - the command's data output

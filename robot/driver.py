@@ -1,6 +1,6 @@
 """The real arm: `ur_rtde` in a supervised child process (`python -m robot.driver`), and its client `UrDriverArm`.
 
-Why a child process (../shared/docs/rtde-mock-protocol.md §3): the `ur_rtde` 1.6.5 bindings hold
+Why a child process (docs/notes/rtde-protocol.md, deployment constraints): the `ur_rtde` 1.6.5 bindings hold
 the GIL during blocking calls (a blocking moveL would freeze every thread of the agent, Zenoh
 callbacks included), and when the control interface's RTDE link drops its reconnect loop segfaults
 the process. In the child a segfault costs only the child: the agent sees the pipe close, fails the

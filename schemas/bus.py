@@ -10,7 +10,7 @@ Every session built here also caps what zenoh itself reassembles: a message over
 hostile sender cannot make a receiver buffer a huge payload (zenoh's default allows 1 GiB) before
 `max_bytes` even sees it; the session keeps serving.
 
-Delivery semantics (see ../shared/docs/zenoh-notes.md): `publish(..., reliable=True)` uses
+Delivery semantics (see docs/notes/zenoh.md): `publish(..., reliable=True)` uses
 congestion control BLOCK (job and delivery events must not be dropped under load); the default
 DROP suits latest-wins streams such as detections.
 """
@@ -116,7 +116,7 @@ def zenoh_config_json(
         "connect": {
             "endpoints": list(connect),
             "timeout_ms": open_timeout_ms,
-            # Fast reconnect after a router restart: 0.23 s instead of 4 s (zenoh-notes §2).
+            # Fast reconnect after a router restart: 0.23 s instead of 4 s (docs/notes/zenoh.md, faults and reconnection).
             "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
         },
         "listen": {"endpoints": list(listen)},

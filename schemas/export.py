@@ -8,10 +8,12 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from schemas.cell import DeliveryEvent, JobStatus
+from schemas.operator import OperatorReply, OperatorRequest
 from schemas.robot import RobotState
 from schemas.vision import DetectionFrame
 
-MESSAGES: tuple[type[BaseModel], ...] = (DetectionFrame, DeliveryEvent, JobStatus, RobotState)
+MESSAGES: tuple[type[BaseModel], ...] = (DetectionFrame, DeliveryEvent, JobStatus, RobotState, OperatorRequest,
+                                         OperatorReply)
 
 
 def export_schemas(directory: Path) -> list[Path]:

@@ -127,8 +127,8 @@ def test_canary_pinned_ur_rtde_crashes_when_its_control_link_drops(fresh):
         how = "hung for 20 s (killed)" if hung else f"exited with code {p.returncode}, not by a signal"
         pytest.fail(f"ur_rtde {installed} no longer crashes when its control link drops (the client {how}): "
                     "the supervised driver process (robot/driver.py) may no longer be needed; update this "
-                    "canary and the docs (README 'Robot agent' and 'Mock UR controller', "
-                    "../shared/docs/rtde-mock-protocol.md sections 3.3 and 12.4). Client output:\n"
+                    "canary and the docs (docs/robot-agent.md and docs/mock-controller.md, "
+                    "docs/notes/rtde-protocol.md, deployment constraints and signalling faults). Client output:\n"
                     f"{out[-2000:]}", pytrace=False)
     assert "survived" not in out
     # how it died, as recorded above: in the reconnect loop, after re-uploading the script
