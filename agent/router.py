@@ -28,9 +28,12 @@ log = logging.getLogger(__name__)
 #: The agent identities of a cell and what each may do (README, Deploy).
 ROLES: dict[str, str] = {
     "vision": "publishes vision/** (detections, preview), serves the vision/latest query",
-    "robot": "publishes robot/** and jobs/**; reads amr/** and vision/detections, queries vision/latest",
+    "robot": ("publishes robot/** and jobs/**, serves the operator/** actions; reads amr/** and "
+              "vision/detections, queries vision/latest"),
     "amr": "publishes amr/** (deliveries); reads jobs/** and robot/**, queries them",
-    "monitor": "reads everything of the cell, queries vision/latest; publishes nothing",
+    "monitor": "reads everything of the cell, queries vision/latest; publishes nothing, no operator actions",
+    "operator": ("queries the operator/** actions the robot agent serves (clear-attention, ...) and reads "
+                 "what monitor reads; publishes nothing"),
 }
 
 
@@ -125,9 +128,10 @@ def role_grants(role: str, cell_id: str) -> list[Grant]:
     own_alive = [f"{c}/alive/{role}/**"]
     if role == "vision":
         return _publish([f"{c}/vision/**"]) + _serve([f"{c}/vision/**"]) + _token(own_alive)
+    operator = [f"{c}/operator/**"]  # operator actions: served by robot, asked by operator only
     if role == "robot":
         mine = [f"{c}/robot/**", f"{c}/jobs/**"]
-        return (_publish(mine) + _serve(mine) + _subscribe([f"{c}/amr/**", f"{c}/vision/detections"])
+        return (_publish(mine) + _serve(mine + operator) + _subscribe([f"{c}/amr/**", f"{c}/vision/detections"])
                 + _ask([f"{c}/vision/latest", f"{c}/amr/**"]) + _token(own_alive) + _watch(alive))
     if role == "amr":
         mine = [f"{c}/amr/**"]
@@ -135,6 +139,8 @@ def role_grants(role: str, cell_id: str) -> list[Grant]:
                 + _ask([f"{c}/jobs/**", f"{c}/robot/**"]) + _token(own_alive) + _watch(alive))
     if role == "monitor":
         return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"]) + _watch(alive)
+    if role == "operator":  # the monitor's reads, plus the operator actions (which move the arm's state)
+        return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"] + operator) + _watch(alive)
     raise ConfigError(f"unknown identity role {role!r}; known: {', '.join(ROLES)}")
 
 
@@ -155,7 +161,11 @@ def link_grants(export: list[str], import_: list[str], export_alive: list[str],
 
 
 def crossing_keys(cell_id: str) -> dict[str, list[str]]:
-    """What crosses between a cell router and the plant router (vision/** stays in the cell)."""
+    """What crosses between a cell router and the plant router. vision/** stays in the cell, and so
+    does operator/**: an operator action is asked by `operator.<cell>` on the cell's own router.
+    A plant-level operator (asking from the plant router) would need operator/** among the keys the
+    cell exports (queryable declarations and replies out, queries in) and a plant identity allowed
+    to ask: its own decision, not made here."""
     c = f"{ROOT}/{_chunk(cell_id, 'cell id')}"
     return {"up": [f"{c}/jobs/**", f"{c}/robot/**"], "down": [f"{c}/amr/**"],
             "up_alive": [f"{c}/alive/**"], "down_alive": [f"{c}/alive/amr/**"]}

@@ -39,13 +39,23 @@ class Routers:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, config: Path, port: int) -> subprocess.Popen:
-        proc = subprocess.Popen([*pickcell_cmd(), "router", "--zenoh-config", str(config)], cwd=REPO,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ})
+    def start(self, config: Path, port: int, log: Path | None = None, rust_log: str | None = None) -> subprocess.Popen:
+        """With `log`, the router's stdout (where zenoh's own log goes, `rust_log` its RUST_LOG) and
+        stderr go to that file."""
+        env = {**os.environ, **({"RUST_LOG": rust_log} if rust_log else {})}
+        out = log.open("wb") if log is not None else None
+        try:
+            proc = subprocess.Popen([*pickcell_cmd(), "router", "--zenoh-config", str(config)], cwd=REPO,
+                                    stdout=out or subprocess.DEVNULL, stderr=out or subprocess.PIPE, env=env)
+        finally:
+            if out is not None:
+                out.close()  # the child holds its own descriptor
         self.procs.append(proc)
         wait_for(lambda: port_open("127.0.0.1", port) or proc.poll() is not None, 20, what="router port")
         if proc.poll() is not None:
-            raise AssertionError(f"router exited: {proc.stderr.read().decode() if proc.stderr else ''}")
+            why = (log.read_text(errors="replace") if log is not None
+                   else proc.stderr.read().decode() if proc.stderr else "")
+            raise AssertionError(f"router exited: {why}")
         return proc
 
     def stop_all(self) -> None:
@@ -60,7 +70,7 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         pytest.skip("deploy/make-certs.sh needs openssl")
     root = tmp_path_factory.mktemp("certs")
     cell1 = make_certs(root / CELL, CELL, "--host", "127.0.0.1")
-    cell2 = make_certs(root / "cell-2", "cell-2", "--ca", str(cell1), "--identities", "robot")
+    cell2 = make_certs(root / "cell-2", "cell-2", "--ca", str(cell1), "--identities", "robot operator")
     rogue = make_certs(root / "rogue", CELL)  # a different CA, same CNs
     return {"cell1": cell1, "cell2": cell2, "rogue": rogue, "root": root}
 
@@ -85,3 +95,20 @@ def cell_router(certs: dict[str, Path], routers: Routers) -> str:
     return endpoint
 
 
+
+
+#: The router's log of every access-control decision (what tests/deploy/test_security.py reads).
+ACL_TRACE = "zenoh::net::routing::interceptor::access_control=trace"
+
+
+@pytest.fixture(scope="package")
+def traced_cell_router(certs: dict[str, Path], routers: Routers) -> tuple[str, Path]:
+    """A second cell-1 router like `cell_router`, logging its access-control decisions (trace) to
+    a file: (its tls/ endpoint, the log file). Shows that the router, not a client, refused."""
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    conf = render(["router-config", "--cell", CELL, "--certs", str(certs["cell1"]), "--listen", endpoint],
+                  certs["root"] / "router-traced.json5")
+    log = certs["root"] / "router-traced.log"
+    routers.start(conf, port, log=log, rust_log=ACL_TRACE)
+    return endpoint, log

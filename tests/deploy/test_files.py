@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from agent.router import cell_router_config, plant_router_config, render_json5
+from agent.router import ROLES, cell_router_config, identity_cn, plant_router_config, render_json5
+from schemas import keys
 from schemas.errors import ConfigError
 from tests.conftest import REPO, pickcell_cmd
 
@@ -51,12 +52,43 @@ def test_example_configs_load_in_zenoh_and_match_the_renderer(name):
 def test_acl_subjects_are_the_certificate_cns():
     conf = cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"])
     cns = {cn for s in conf["access_control"]["subjects"] for cn in s["cert_common_names"]}
-    assert cns == {"vision.cell-7", "robot.cell-7", "amr.cell-7", "monitor.cell-7"}
+    assert cns == {"vision.cell-7", "robot.cell-7", "amr.cell-7", "monitor.cell-7", "operator.cell-7"}
     keys = {k for r in conf["access_control"]["rules"] for k in r["key_exprs"]}
     assert all(k.startswith("pickcell/cell-7/") for k in keys)
     vision_puts = [r for r in conf["access_control"]["rules"]
                    if r["id"].startswith("vision.") and "put" in r["messages"] and r["flows"] == ["ingress"]]
     assert [r["key_exprs"] for r in vision_puts] == [["pickcell/cell-7/vision/**"]]
+
+
+def _allowed(conf: dict, message: str, flow: str, key: str) -> set[str]:
+    """The subjects with a rule allowing `message` in `flow` on a key expression that includes `key`."""
+    import zenoh
+
+    acl = conf["access_control"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    return {subject for pol in acl["policies"] for subject in pol["subjects"] for rid in pol["rules"]
+            if message in rules[rid]["messages"] and flow in rules[rid]["flows"]
+            and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in rules[rid]["key_exprs"])}
+
+
+@pytest.mark.parametrize("action", ["clear-attention", "pause", "unlock-protective-stop"])
+def test_operator_actions_are_served_by_robot_and_asked_by_operator_only(action):
+    """operator/** : the robot identity serves it, only operator.<cell> may ask, and it does not
+    cross the cell/plant link (the plant router's ACL and the cell's link policy leave it out)."""
+    key = keys.operator_key("cell-7", action)
+    cell = cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"], connect=["tls/plant:7447"])
+    assert _allowed(cell, "query", "ingress", key) == {"operator.cell-7"}
+    assert _allowed(cell, "reply", "egress", key) == {"operator.cell-7"}
+    assert _allowed(cell, "declare_queryable", "egress", key) == {"operator.cell-7"}
+    assert _allowed(cell, "declare_queryable", "ingress", key) == {"robot.cell-7"}
+    assert _allowed(cell, "reply", "ingress", key) == {"robot.cell-7"}
+    assert _allowed(cell, "query", "egress", key) == {"robot.cell-7"}  # not router.plant
+    assert _allowed(cell, "put", "ingress", key) == set()  # nobody publishes there
+    plant = plant_router_config(["cell-7"], Path("/c"), ["tls/127.0.0.1:1"])
+    for message in ("query", "reply", "declare_queryable"):
+        for flow in ("ingress", "egress"):
+            assert _allowed(plant, message, flow, key) == set(), (message, flow)
+    assert "operator" in ROLES and identity_cn("operator", "cell-7") == "operator.cell-7"
 
 
 def test_plant_config_scopes_each_cell_router_to_its_cell():

@@ -29,7 +29,7 @@ def test_certificates_of_a_cell(certs):
     d = certs["cell1"]
     ca = cert(d / "ca.pem")
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
-    for name in ("router", "vision", "robot", "amr", "monitor"):
+    for name in ("router", "vision", "robot", "amr", "monitor", "operator"):
         c = cert(d / f"{name}.pem")
         assert cn(c) == f"{name}.{CELL}"
         assert c.issuer == ca.subject

@@ -4,6 +4,9 @@ deploy/make-certs.sh."""
 
 from __future__ import annotations
 
+import json
+import re
+import subprocess
 import threading
 from pathlib import Path
 
@@ -11,13 +14,15 @@ import pytest
 import zenoh
 
 from schemas import keys
+from schemas.base import now_ns
 from schemas.bus import ZenohBus
 from schemas.cell import DeliveryEvent, JobState, JobStatus
 from schemas.config import TlsConfig, ZenohConfig, load_config
 from schemas.errors import BusError
+from schemas.operator import CLEAR_ATTENTION, OperatorReply, OperatorRequest
 from schemas.tls import open_bus
 from schemas.vision import DetectionFrame
-from tests.conftest import EXAMPLE_CONFIG, wait_for
+from tests.conftest import EXAMPLE_CONFIG, REPO, pickcell_cmd, wait_for
 from tests.deploy.conftest import CELL
 
 pytestmark = pytest.mark.integration
@@ -213,3 +218,108 @@ def test_an_identity_of_another_cell_gets_no_rights(cell_router, certs):
         robot.publish(keys.job_key(CELL, "after"), job("after"), reliable=True)
         wait_for(lambda: "after" in jobs.ids("job_id"), 10, what="the allowed job after the forged one")
         assert "forged" not in jobs.ids("job_id")
+
+
+# ----------------------------------------------------------------------------- operator actions
+
+
+class OperatorAction:
+    """A stand-in for the robot agent's operator queryable: records who asked (the request's
+    `identity`, which each test client sets to its certificate's role) and replies ok."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.asked: list[OperatorRequest] = []
+
+    def __call__(self, params: str, payload: bytes | None) -> OperatorReply:
+        req = OperatorRequest.model_validate_json(payload or b"")
+        with self._lock:
+            self.asked.append(req)
+        return OperatorReply(cell_id=CELL, stamp_ns=now_ns(), action=CLEAR_ATTENTION, ok=True,
+                             detail=f"cleared for {req.identity}: {req.note}")
+
+    def who(self) -> list[str]:
+        with self._lock:
+            return [r.identity for r in self.asked]
+
+
+def operator_request(identity: str) -> OperatorRequest:
+    return OperatorRequest(cell_id=CELL, stamp_ns=now_ns(), identity=identity)
+
+
+def ask_until_answered(bus: ZenohBus, key: str, identity: str) -> list[OperatorReply]:
+    """Query until the robot's queryable declaration has reached the router and it answers."""
+    return wait_for(lambda: bus.query(key, OperatorReply, payload=operator_request(identity), timeout_s=1.0), 15,
+                    interval_s=0.05, what=f"the operator action answering {identity}")
+
+
+def router_refusal(log: Path, cn: str, zid: str, key: str) -> list[str]:
+    """The router's access-control trace lines that refuse a query of `cn` (session `zid`) on `key`
+    at ingress: the rule check for an identity with a policy, or, for a CN without one (another
+    cell's), the line applying the default deny to that session."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text(errors="replace"))  # zenoh colours its log
+    return [line for line in text.splitlines()
+            if (f"CertCommonName({cn})" in line and f"is unauthorized to Query (ingress) on {key}" in line)
+            or f"{zid} did not match any configured ACL subject. Default permission `Deny`" in line]
+
+
+def test_only_the_operator_identity_reaches_an_operator_action(traced_cell_router, certs):
+    """The robot identity serves operator/clear-attention; operator.cell-1 gets its reply. monitor,
+    vision, amr, a second robot session and operator.cell-2 (same CA) send the same query with
+    `session.get` (no client-side filtering): the router receives it, refuses it at ingress (its
+    trace says so), they get no reply at all (not even an error) and the handler never runs."""
+    endpoint, log = traced_cell_router
+    d = certs["cell1"]
+    key = keys.operator_key(CELL, CLEAR_ATTENTION)
+    action = OperatorAction()
+    with client(endpoint, d, "robot") as robot:
+        robot.queryable(key, action)
+        with client(endpoint, d, "operator") as operator:
+            (reply,) = ask_until_answered(operator, key, "operator")
+            assert reply.ok and reply.action == CLEAR_ATTENTION and reply.detail.startswith("cleared for operator")
+
+        refused = [("monitor", d), ("vision", d), ("amr", d), ("robot", d), ("operator", certs["cell2"])]
+        for role, certs_dir in refused:
+            cn = f"{role}.{certs_dir.name}"
+            with client(endpoint, certs_dir, role) as other:
+                replies = list(other.session.get(key, payload=operator_request(role).model_dump_json(), timeout=1.0))
+                assert replies == [], f"{cn} got a reply from the operator action"
+                assert other.query(key, OperatorReply, payload=operator_request(role), timeout_s=1.0) == []
+                zid = str(other.session.zid())
+            wait_for(lambda cn=cn, zid=zid: router_refusal(log, cn, zid, key), 5, what=f"the router refusing {cn}'s query")
+
+        with client(endpoint, d, "operator") as operator:  # after every refused query: still only the operator
+            (reply,) = ask_until_answered(operator, key, "operator-again")
+            assert reply.ok
+        assert set(action.who()) == {"operator", "operator-again"}, action.who()
+
+
+def test_clear_attention_command_over_mutual_tls(traced_cell_router, certs, tmp_path):
+    """`pickcell clear-attention --tls DIR --identity operator` gets the robot identity's reply;
+    with `--identity monitor` the router drops the query: no reply, exit 2, the handler never ran."""
+    endpoint, _ = traced_cell_router
+    d = certs["cell1"]
+    key = keys.operator_key(CELL, CLEAR_ATTENTION)
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f'[cell]\nid = "{CELL}"\n[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\n')
+    action = OperatorAction()
+
+    def clear_attention(identity: str, timeout_s: float) -> subprocess.CompletedProcess:
+        return subprocess.run([*pickcell_cmd(), "clear-attention", "--config", str(cfg), "--connect", endpoint,
+                               "--tls", str(d), "--identity", identity, "--note", "jogged clear",
+                               "--timeout-s", str(timeout_s)], cwd=REPO, capture_output=True, text=True, timeout=60)
+
+    with client(endpoint, d, "robot") as robot:
+        robot.queryable(key, action)
+        with client(endpoint, d, "operator") as operator:
+            ask_until_answered(operator, key, "warm-up")  # the declaration has reached the router
+
+        r = clear_attention("operator", 5.0)
+        assert r.returncode == 0, r.stderr
+        reply = OperatorReply.model_validate(json.loads(r.stdout.strip().splitlines()[-1]))
+        assert reply.ok and reply.detail == "cleared for operator: jogged clear"
+
+        r = clear_attention("monitor", 1.0)
+        assert r.returncode == 2 and "no robot agent answered" in r.stderr and "Traceback" not in r.stderr
+    assert action.who() == ["warm-up", "operator"]
+    assert [r.note for r in action.asked] == [None, "jogged clear"]
