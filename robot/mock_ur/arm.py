@@ -5,16 +5,14 @@ advances the motion each control cycle and decides what a violation does.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
 from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur import motion as M
+from robot.mock_ur.events import Emit
 from schemas.config import MockConfig
 
-Emit = Callable[..., None]
 _ZERO_TWIST = (0.0,) * 6
 
 

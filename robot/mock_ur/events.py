@@ -10,9 +10,12 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 log = logging.getLogger(__name__)
+
+Emit = Callable[..., None]  # EventLog.emit: (type_, **fields)
 
 
 class EventLog:

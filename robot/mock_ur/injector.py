@@ -71,6 +71,13 @@ class FaultInjector:
         self.stall_until_s = 0.0
         self.slow_factor = 1.0
 
+    def clear(self) -> None:
+        """Control API `clear_faults()`: every fault off, the world's included."""
+        self.reset()
+        self.ctl.world.gripper_empty_count = 0
+        self.ctl.world.door_stuck = False
+        self.ctl.emit("faults_cleared")
+
     def names(self) -> list[str]:
         """The armed faults, then the scheduled ones as `name@due_s`."""
         return [f.name for f in self.armed] + [f"{f.name}@{t:.3f}" for t, f in self.timed]
@@ -153,4 +160,4 @@ def _door_stuck(inj: FaultInjector, f: Fault) -> None:
 
 @_action("program_stop")
 def _program_stop(inj: FaultInjector, f: Fault) -> None:
-    inj.ctl.end_program("injected fault program_stop")
+    inj.ctl.stop_program("injected fault program_stop")

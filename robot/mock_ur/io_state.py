@@ -8,11 +8,11 @@ Bit numbering as in actual_digital_*_bits: 0-7 standard, 8-15 configurable, 16-1
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
-from robot.mock_ur.program import DIGITAL_BITS
+from robot.mock_ur.events import Emit
 
-Emit = Callable[..., None]
+DIGITAL_BITS = 18  # standard 0-7, configurable 8-15, tool 16-17
 # RTDE input field prefix -> (first bit, width)
 _DO_GROUPS = (("standard", 0, 8), ("configurable", 8, 8), ("tool", 16, 2))
 

@@ -13,6 +13,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from robot.mock_ur.io_state import DIGITAL_BITS
+
 
 class RuntimeState(IntEnum):
     """RTDE `runtime_state`."""
@@ -35,7 +37,6 @@ _DEF_RE = re.compile(r"def\s+(\w+)\s*\(\s*\)\s*:")
 _OFFSET_MARKERS = ("# float register offset", "# int register offset")
 _PATH_MARKER = "# inject move path"
 _DO_BIT_BASE = {"standard_": 0, "configurable_": 8, "tool_": 16}
-DIGITAL_BITS = 18  # standard 0-7, configurable 8-15, tool 16-17
 
 
 def first_line(text: str) -> str:

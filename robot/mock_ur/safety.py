@@ -8,10 +8,9 @@ Pure state: the controller stops the motion and the program around these transit
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from enum import IntEnum, IntFlag
 
-Emit = Callable[..., None]
+from robot.mock_ur.events import Emit
 
 
 class RobotMode(IntEnum):

@@ -20,7 +20,7 @@ import numpy as np
 from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur import motion as M
-from robot.mock_ur.commands import NOT_MODELLED, Command, non_finite_arg
+from robot.mock_ur.commands import NOT_MODELLED, REALTIME, Command, non_finite_arg
 from robot.mock_ur.program import PathLeg
 from robot.mock_ur.registers import DONE, READY, Registers
 from robot.mock_ur.safety import Watchdog
@@ -220,7 +220,11 @@ class ControlScript:
         else:
             dur = float(np.max(np.abs(arm.qd))) / decel if decel > 0 else 0.0
         arm.drop_motion("stopping")
-        return self._run(M.StopMotion(arm.q.copy(), arm.qd.copy(), dur), now_s, False, None) or async_
+        self.ctl.start_motion(M.StopMotion(arm.q.copy(), arm.qd.copy(), dur), now_s, False, None)
+        if async_:
+            return True
+        self.sync_busy = True
+        return False
 
     # ------------------------------------------------------------------ settings
 
@@ -254,7 +258,7 @@ class ControlScript:
 
     @_command(C.STOP_SCRIPT)
     def _stop_script(self, cmd: int, now_s: float) -> bool:
-        self.ctl.end_program("stopScript")
+        self.ctl.stop_program("stopScript")
         return False  # the program ends without answering 2
 
     # ------------------------------------------------------------------ queries
@@ -409,3 +413,7 @@ class ControlScript:
                C.GET_TARGET_JOINT_ACCELERATIONS, C.GET_JACOBIAN, C.GET_JACOBIAN_TIME_DERIVATIVE)
     def _realtime_not_modelled(self, cmd: int, now_s: float) -> None:
         pass
+
+
+if set(_REALTIME) != REALTIME:  # the protocol's realtime set and the handlers must agree
+    raise RuntimeError(f"realtime handlers {sorted(set(_REALTIME) ^ REALTIME)} disagree with commands.REALTIME")

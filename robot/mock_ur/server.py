@@ -19,9 +19,11 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from robot.mock_ur import control_api
 from robot.mock_ur import dashboard as D
 from robot.mock_ur import rtde as R
 from robot.mock_ur.controller import Controller
@@ -115,7 +117,7 @@ class RtdeConn:
                 data = self.sock.recv(65536)
                 if not data:
                     break
-                while ctl.stalled(self.kind) and not self.closed:
+                while ctl.faults.stalled(self.kind) and not self.closed:
                     time.sleep(0.01)
                 for mtype, payload in reader.feed(data):
                     self.handle(mtype, payload)
@@ -138,73 +140,96 @@ class RtdeConn:
             self.kind = "receive"
 
     def handle(self, mtype: int, payload: bytes) -> None:
+        handler = self._HANDLERS.get(mtype)
+        if handler is not None:  # TEXT_MESSAGE from a client: ignored
+            handler(self, payload)
+
+    def _protocol_version(self, payload: bytes) -> None:
+        if len(payload) != 2:
+            raise R.ProtocolError(f"protocol version request of {len(payload)} bytes")
+        self.send(R.frame(R.REQUEST_PROTOCOL_VERSION, b"\x01"))
+
+    def _controller_version(self, payload: bytes) -> None:
+        if payload:
+            raise R.ProtocolError("controller version request with a payload")
+        version = R.version_tuple(self.server.ctl.mock.controller_version)
+        self.send(R.frame(R.GET_URCONTROL_VERSION, struct.pack(">IIII", *version)))
+
+    def _setup_outputs(self, payload: bytes) -> None:
         ctl = self.server.ctl
-        if mtype == R.REQUEST_PROTOCOL_VERSION:
-            if len(payload) != 2:
-                raise R.ProtocolError(f"protocol version request of {len(payload)} bytes")
-            self.send(R.frame(mtype, b"\x01"))
-        elif mtype == R.GET_URCONTROL_VERSION:
-            if payload:
-                raise R.ProtocolError("controller version request with a payload")
-            self.send(R.frame(mtype, struct.pack(">IIII", *R.version_tuple(ctl.mock.controller_version))))
-        elif mtype == R.CONTROL_PACKAGE_SETUP_OUTPUTS:
-            if len(payload) < 9:
-                raise R.ProtocolError("output setup without frequency and names")
-            (freq,) = struct.unpack_from(">d", payload)
-            names = R.split_names(payload[8:])
-            types = [R.output_type(n) or "NOT_FOUND" for n in names]
-            if not freq > 0 or freq != freq or freq == float("inf"):
-                self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
-                raise R.ProtocolError(f"output frequency {freq}")
-            if "NOT_FOUND" in types:
-                self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
-                bad = [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"]
-                raise R.ProtocolError(f"output recipe with unknown variables {bad}")
-            if freq > ctl.mock.tick_hz:
-                log.warning("rtde #%d asked for %.1f Hz; streaming at %.1f Hz", self.index, freq, ctl.mock.tick_hz)
-            with ctl.lock:
-                self.output = R.OutputRecipe.compile(names, min(freq, ctl.mock.tick_hz))
-                self.div = max(1, round(ctl.mock.tick_hz / min(freq, ctl.mock.tick_hz)))
-                self._classify()
-            log.info("rtde #%d: output recipe of %d variables at %.1f Hz", self.index, len(names), freq)
-            self.send(R.frame(mtype, b"\x01" + ",".join(types).encode()))
-        elif mtype == R.CONTROL_PACKAGE_SETUP_INPUTS:
-            names = R.split_names(payload)
-            types = [R.input_type(n) or "NOT_FOUND" for n in names]
-            if "NOT_FOUND" in types:
-                self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
-                bad = [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"]
-                raise R.ProtocolError(f"input recipe with unknown variables {bad}")
-            in_use = self.server.claim_inputs(self, names)
-            if in_use:
-                types = ["IN_USE" if n in in_use else t for n, t in zip(names, types, strict=True)]
-                log.warning("rtde #%d: input variables already in use by another client: %s", self.index, in_use)
-                self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
-                return
-            rid = len(self.inputs) + 1
-            if rid > 255:
-                raise R.ProtocolError("more than 255 input recipes")
-            self.inputs[rid] = R.InputRecipe(tuple(names), tuple(types))
+        mtype = R.CONTROL_PACKAGE_SETUP_OUTPUTS
+        if len(payload) < 9:
+            raise R.ProtocolError("output setup without frequency and names")
+        (freq,) = struct.unpack_from(">d", payload)
+        names = R.split_names(payload[8:])
+        types = [R.output_type(n) or "NOT_FOUND" for n in names]
+        if not freq > 0 or freq != freq or freq == float("inf"):
+            self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
+            raise R.ProtocolError(f"output frequency {freq}")
+        if "NOT_FOUND" in types:
+            self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
+            bad = [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"]
+            raise R.ProtocolError(f"output recipe with unknown variables {bad}")
+        if freq > ctl.mock.tick_hz:
+            log.warning("rtde #%d asked for %.1f Hz; streaming at %.1f Hz", self.index, freq, ctl.mock.tick_hz)
+        with ctl.lock:
+            self.output = R.OutputRecipe.compile(names, min(freq, ctl.mock.tick_hz))
+            self.div = max(1, round(ctl.mock.tick_hz / min(freq, ctl.mock.tick_hz)))
             self._classify()
-            self.send(R.frame(mtype, bytes([rid]) + ",".join(types).encode()))
-        elif mtype == R.CONTROL_PACKAGE_START:
-            ok = self.output is not None
-            self.count = 0
-            self.started = ok
-            self.send(R.frame(mtype, b"\x01" if ok else b"\x00"))
-        elif mtype == R.CONTROL_PACKAGE_PAUSE:
-            self.started = False
-            self.send(R.frame(mtype, b"\x01"))
-        elif mtype == R.DATA_PACKAGE:
-            if not payload:
-                raise R.ProtocolError("data package without a recipe id")
-            recipe = self.inputs.get(payload[0])
-            if recipe is None:
-                raise R.ProtocolError(f"data package for unknown input recipe {payload[0]}")
-            fields = recipe.parse(payload[1:], on_extra=lambda m: log.debug("rtde #%d: %s", self.index, m))
-            with ctl.lock:
-                ctl.apply_inputs(fields, control=self.kind == "control")
-        # TEXT_MESSAGE from a client: ignored
+        log.info("rtde #%d: output recipe of %d variables at %.1f Hz", self.index, len(names), freq)
+        self.send(R.frame(mtype, b"\x01" + ",".join(types).encode()))
+
+    def _setup_inputs(self, payload: bytes) -> None:
+        mtype = R.CONTROL_PACKAGE_SETUP_INPUTS
+        names = R.split_names(payload)
+        types = [R.input_type(n) or "NOT_FOUND" for n in names]
+        if "NOT_FOUND" in types:
+            self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
+            bad = [n for n, t in zip(names, types, strict=True) if t == "NOT_FOUND"]
+            raise R.ProtocolError(f"input recipe with unknown variables {bad}")
+        in_use = self.server.claim_inputs(self, names)
+        if in_use:
+            types = ["IN_USE" if n in in_use else t for n, t in zip(names, types, strict=True)]
+            log.warning("rtde #%d: input variables already in use by another client: %s", self.index, in_use)
+            self.send(R.frame(mtype, b"\x00" + ",".join(types).encode()))
+            return
+        rid = len(self.inputs) + 1
+        if rid > 255:
+            raise R.ProtocolError("more than 255 input recipes")
+        self.inputs[rid] = R.InputRecipe(tuple(names), tuple(types))
+        self._classify()
+        self.send(R.frame(mtype, bytes([rid]) + ",".join(types).encode()))
+
+    def _start(self, payload: bytes) -> None:
+        ok = self.output is not None
+        self.count = 0
+        self.started = ok
+        self.send(R.frame(R.CONTROL_PACKAGE_START, b"\x01" if ok else b"\x00"))
+
+    def _pause(self, payload: bytes) -> None:
+        self.started = False
+        self.send(R.frame(R.CONTROL_PACKAGE_PAUSE, b"\x01"))
+
+    def _data(self, payload: bytes) -> None:
+        if not payload:
+            raise R.ProtocolError("data package without a recipe id")
+        recipe = self.inputs.get(payload[0])
+        if recipe is None:
+            raise R.ProtocolError(f"data package for unknown input recipe {payload[0]}")
+        fields = recipe.parse(payload[1:], on_extra=lambda m: log.debug("rtde #%d: %s", self.index, m))
+        ctl = self.server.ctl
+        with ctl.lock:
+            ctl.apply_inputs(fields, control=self.kind == "control")
+
+    _HANDLERS: dict[int, Callable[[RtdeConn, bytes], None]] = {
+        R.REQUEST_PROTOCOL_VERSION: _protocol_version,
+        R.GET_URCONTROL_VERSION: _controller_version,
+        R.CONTROL_PACKAGE_SETUP_OUTPUTS: _setup_outputs,
+        R.CONTROL_PACKAGE_SETUP_INPUTS: _setup_inputs,
+        R.CONTROL_PACKAGE_START: _start,
+        R.CONTROL_PACKAGE_PAUSE: _pause,
+        R.DATA_PACKAGE: _data,
+    }
 
 
 class MockServer:
@@ -355,7 +380,7 @@ class MockServer:
                     if c.count < c.div:
                         continue
                     c.count = 0
-                    if ctl.stalled(c.kind):
+                    if ctl.faults.stalled(c.kind):
                         continue
                     data = packed.get(c.output.names)
                     if data is None:
@@ -374,7 +399,7 @@ class MockServer:
 
     def _dashboard_client(self, sock: socket.socket, addr: Any) -> None:
         ctl = self.ctl
-        while ctl.stalled("dashboard") and not self.stop_event.is_set():
+        while ctl.faults.stalled("dashboard") and not self.stop_event.is_set():
             time.sleep(0.01)
         sock.sendall((D.WELCOME + "\n").encode())
         buf = b""
@@ -396,7 +421,7 @@ class MockServer:
                     return
                 if not line:
                     continue
-                while ctl.stalled("dashboard") and not self.stop_event.is_set():
+                while ctl.faults.stalled("dashboard") and not self.stop_event.is_set():
                     time.sleep(0.01)
                 with ctl.lock:
                     reply, close = D.handle(ctl, line)
@@ -482,86 +507,12 @@ class MockServer:
                 log.warning("control API %s: malformed request, closing this connection", addr)
                 return
             try:
-                result = self.control(req["op"], req.get("args") or {})
+                result = control_api.call(self, req["op"], req.get("args") or {})
                 reply = {"ok": True, "result": result}
             except (ValueError, KeyError, TypeError) as e:
                 reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
             f.write((json.dumps(reply, default=_json_default) + "\n").encode())
             f.flush()
-
-    def control(self, op: str, args: dict[str, Any]) -> Any:
-        ctl = self.ctl
-        if op == "connections":
-            return self.connections()
-        with ctl.lock:
-            if op == "ping":
-                return {"host": self.host, "now_s": time.monotonic()}
-            if op == "world":
-                st = ctl.world_state()
-                st["connections"] = self.connections()
-                return st
-            if op == "place_part":
-                size = args.get("size_m") or (args.get("width_m", 0.04), args.get("depth_m", args.get("width_m", 0.04)),
-                                              args.get("thickness_m", 0.02))
-                pose = [float(x) for x in args["pose"]]
-                if len(pose) != 6:
-                    raise ValueError(f"pose needs 6 values [x,y,z,rx,ry,rz], got {len(pose)}")
-                ctl.world.T_base_tcp = ctl.T_base_tcp  # the TCP as it is now (a part handed to the gripper)
-                location = str(args.get("location", "table"))
-                ctl.world.place_part(str(args["part_id"]), str(args.get("label", "")), pose,
-                                     tuple(float(s) for s in size), location)
-                if location == "gripper":
-                    # handed to the gripper = the gripper closed on it, in the same control cycle
-                    # (the world follows the output's level: a low output would drop it at once)
-                    ctl.do_bits |= 1 << ctl.world.gripper_cfg.close_output_bit
-                return None
-            if op == "set_output":
-                bit = int(args["bit"])
-                if not 0 <= bit <= 17:
-                    raise ValueError(f"digital output bit must be 0..17, got {bit}")
-                ctl.do_bits = ctl.do_bits | (1 << bit) if args["value"] else ctl.do_bits & ~(1 << bit)
-                ctl.emit("operator_output", bit=bit, value=bool(args["value"]))
-                return None
-            if op == "set_camera":
-                ctl.camera_connected = bool(args["connected"])
-                ctl.emit("camera", connected=ctl.camera_connected)
-                return None
-            if op == "remove_part":
-                ctl.world.remove_part(str(args["part_id"]))
-                return None
-            if op == "inject":
-                ctl.inject_named(str(args["fault"]), dict(args.get("params") or {}))
-                return None
-            if op == "clear_faults":
-                ctl.clear_faults()
-                return None
-            if op == "release_estop":
-                ctl.release_estop()
-                return None
-            if op == "events":
-                return ctl.events_since(args.get("since"), args.get("after_seq"), args.get("types"))
-            if op == "reset":
-                ctl.reset()
-                return None
-            if op == "set_input":
-                ctl.set_input(int(args["bit"]), args.get("value"))
-                return None
-            if op == "set_analog_input":
-                i = int(args["index"])
-                if i not in (0, 1):
-                    raise ValueError(f"analog input index must be 0 or 1, got {i}")
-                ctl.analog_in[i] = float(args["value"])
-                return None
-            if op == "set_joints":
-                ctl.set_joints([float(x) for x in args["q"]])
-                return None
-            if op == "stats":
-                late = sorted(ctl.tick_late_s)
-                n = len(late)
-                return {"ticks": n, "late_p50_s": late[n // 2] if n else None,
-                        "late_p99_s": late[min(n - 1, int(n * 0.99))] if n else None,
-                        "late_max_s": late[-1] if n else None}
-        raise ValueError(f"unknown op {op!r}")
 
 
 def _json_default(o: Any) -> Any:
