@@ -9,16 +9,14 @@ A part's pose is the pose of its top-face centre in the base (= table) frame, +z
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from robot import frames as F
+from robot.mock_ur.events import Emit
 from schemas.config import GripperConfig, MillConfig, MockConfig
-
-Emit = Callable[..., None]
 
 
 @dataclass
@@ -161,24 +159,29 @@ class World:
     # ------------------------------------------------------------------ update
 
     def update(self, now_s: float, do_bits: int, T_base_tcp: np.ndarray) -> int:
+        """Advance to `now_s` with these digital outputs and TCP; returns the digital input bits."""
         self.T_base_tcp = T_base_tcp
-        g, m, mk = self.gripper_cfg, self.mill_cfg, self.mock_cfg
         changed = do_bits ^ self.prev_do
         if changed:
             for bit in range(18):
                 if changed >> bit & 1:
                     self.emit("io_out", bit=bit, value=bool(do_bits >> bit & 1), name=self.out_names.get(bit))
         self.prev_do = do_bits
-
-        # gripper
         # level-triggered like a PLC scan: the gripper, door and vise follow their output's level
-        close = bool(do_bits >> g.close_output_bit & 1)
+        self._update_gripper(now_s, do_bits, T_base_tcp)
+        self._update_door(now_s, do_bits, changed)
+        self._update_vise(now_s, do_bits)
+        self._update_cycle(now_s, do_bits, changed)
+        return self._input_bits()
+
+    def _update_gripper(self, now_s: float, do_bits: int, T_base_tcp: np.ndarray) -> None:
+        close = bool(do_bits >> self.gripper_cfg.close_output_bit & 1)
         if close and self.gripper_state in ("open", "opening"):
-            self.gripper_state, self.gripper_t_s = "closing", now_s + mk.gripper_close_s
+            self.gripper_state, self.gripper_t_s = "closing", now_s + self.mock_cfg.gripper_close_s
             self.emit("gripper", state="closing", tcp_pose=F.T_to_pose(T_base_tcp))
         elif not close and self.gripper_state in ("closed", "closing"):
             self._release(now_s)
-            self.gripper_state, self.gripper_t_s = "opening", now_s + mk.gripper_close_s
+            self.gripper_state, self.gripper_t_s = "opening", now_s + self.mock_cfg.gripper_close_s
             self.emit("gripper", state="opening", tcp_pose=F.T_to_pose(T_base_tcp))
         if self.gripper_state == "closing" and now_s >= self.gripper_t_s:
             self.gripper_state = "closed"
@@ -201,17 +204,18 @@ class World:
             self.gripper_state = "open"
             self.emit("gripper", state="open", tcp_pose=F.T_to_pose(T_base_tcp))
 
-        # mill door
+    def _update_door(self, now_s: float, do_bits: int, changed: int) -> None:
+        m = self.mill_cfg
         want_open = bool(do_bits >> m.door_open_output_bit & 1)
         if want_open and self.door in ("closed", "closing"):
             if self.door_stuck:
                 if changed >> m.door_open_output_bit & 1:
                     self.emit("mill", state="door_stuck")
             else:
-                self.door, self.door_t_s = "opening", now_s + mk.door_move_s
+                self.door, self.door_t_s = "opening", now_s + self.mock_cfg.door_move_s
                 self.emit("mill", state="door_opening")
         elif not want_open and self.door in ("open", "opening"):
-            self.door, self.door_t_s = "closing", now_s + mk.door_move_s
+            self.door, self.door_t_s = "closing", now_s + self.mock_cfg.door_move_s
             self.emit("mill", state="door_closing")
         if self.door == "opening" and now_s >= self.door_t_s:
             self.door = "open"
@@ -221,13 +225,13 @@ class World:
             self.door = "closed"
             self.emit("mill", state="door_closed")
 
-        # vise
-        clamp = bool(do_bits >> m.vise_clamp_output_bit & 1)
+    def _update_vise(self, now_s: float, do_bits: int) -> None:
+        clamp = bool(do_bits >> self.mill_cfg.vise_clamp_output_bit & 1)
         if clamp and self.vise in ("unclamped", "unclamping"):
-            self.vise, self.vise_t_s = "clamping", now_s + mk.clamp_s
+            self.vise, self.vise_t_s = "clamping", now_s + self.mock_cfg.clamp_s
             self.emit("mill", state="vise_clamping")
         elif not clamp and self.vise in ("clamped", "clamping"):
-            self.vise, self.vise_t_s = "unclamping", now_s + mk.clamp_s
+            self.vise, self.vise_t_s = "unclamping", now_s + self.mock_cfg.clamp_s
             self.emit("mill", state="vise_unclamping")
         if self.vise == "clamping" and now_s >= self.vise_t_s:
             self.vise = "clamped"
@@ -236,16 +240,16 @@ class World:
             self.vise = "unclamped"
             self.emit("mill", state="vise_unclamped")
 
-        # cycle
-        start = bool(do_bits >> m.cycle_start_output_bit & 1)
-        if changed >> m.cycle_start_output_bit & 1 and start:
+    def _update_cycle(self, now_s: float, do_bits: int, changed: int) -> None:
+        bit = self.mill_cfg.cycle_start_output_bit
+        if changed >> bit & 1 and do_bits >> bit & 1:
             if self.busy:
                 self.emit("mill", state="cycle_start_ignored", reason="busy")
             elif self.door != "closed" or self.vise != "clamped":
                 self.emit("mill", state="cycle_start_rejected",
                           reason=f"door {self.door}, vise {self.vise}")
             else:
-                self.busy, self.busy_until_s, self.cycle_complete = True, now_s + mk.cycle_s, False
+                self.busy, self.busy_until_s, self.cycle_complete = True, now_s + self.mock_cfg.cycle_s, False
                 self.emit("mill", state="busy", part_id=self._part_in_vise())
         if self.busy and now_s >= self.busy_until_s:
             self.busy, self.cycle_complete = False, True
@@ -254,6 +258,8 @@ class World:
                 self.parts[pid].machined = True
             self.emit("mill", state="cycle_complete", part_id=pid)
 
+    def _input_bits(self) -> int:
+        g, m = self.gripper_cfg, self.mill_cfg
         bits = 0
         if self.held_id is not None and self.gripper_state == "closed":
             bits |= 1 << g.held_input_bit
