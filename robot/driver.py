@@ -39,14 +39,12 @@ from schemas.errors import ArmError
 
 log = logging.getLogger(__name__)
 
-SAFETY_PROTECTIVE_STOP_BIT = 2
 # What ur_rtde prints on stdout when it has lost a link and starts its own reconnect loop.
 _LIB_LINK_MESSAGES = ("Reconnecting", "reconnecting", "Could not receive data", "Lost connection",
                       "closed the connection")
 # Error texts of ur_rtde that mean the socket underneath is gone.
 _LINK_ERRORS = ("Broken pipe", "End of file", "Connection reset", "Connection refused", "not connected",
                 "Bad file descriptor")
-SAFETY_EMERGENCY_STOP_BIT = 7
 
 
 # ============================================================================= child side

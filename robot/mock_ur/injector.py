@@ -112,7 +112,9 @@ class FaultInjector:
                 if after is None:
                     after = float(f.params["fraction"]) * getattr(mot, "duration_s", 0.5)
                 if elapsed_s >= after:
-                    self.armed.remove(f)
+                    # By identity: `==` on Faults compares their params, and the motions kept there
+                    # hold numpy arrays (ValueError, which would end the control cycle's thread).
+                    self.armed = [g for g in self.armed if g is not f]
                     return True
         return False
 
