@@ -373,6 +373,7 @@ class JobView:
     job_ids: tuple[str, ...] = ()  # distinct job ids of its JobStatus messages
     cycle_s: float | None = None
     fault_at: str | None = None
+    controller: str | None = None  # what the mock controller logged during a job that did not load
 
 
 def reason_names(fault: str | None, reason: str | None) -> bool:
@@ -488,6 +489,7 @@ class Soak:
         self._subs: list[Any] = []
         self._warned_no_clear = False
         self.max_events_between_polls = 0
+        self.loads: list[float] = []  # the machine's 1-minute load average after each delivery
         self.t0 = time.monotonic()
 
     # -- plumbing
@@ -545,6 +547,10 @@ class Soak:
                     best[name] = got if old is None else (min(old[0], got[0]), min(old[1], got[1]))
         for name, (rss_mb, fds) in best.items():
             self.samples.setdefault(name, []).append(Sample(x, pids[name], rss_mb, fds))
+
+    def sample_load(self) -> None:
+        with contextlib.suppress(OSError):
+            self.loads.append(os.getloadavg()[0])
 
     def sample_all(self, x: int) -> None:
         for cell in self.sim.cells:
@@ -812,6 +818,7 @@ class Soak:
                     self.recover(cell, d)
                 self.poll_grasps(cell)
                 self.sample_cell(cell, k + 1)
+                self.sample_load()
                 dead = self.dead_children(cell)
                 if dead:  # died by itself (the soak restarts what it kills at once): nothing more to deliver to
                     self.errors.append(f"{cell.cell_id}: after {d.delivery_id}: {dead}; "
@@ -884,11 +891,14 @@ class Soak:
                 if len(mine) > 1 or len(job_ids) > 1:
                     doubled += 1
                 reason = mine[-1][3] if mine and mine[-1][3] else (res.reason if res else "not delivered")
+                story = None
+                if res is not None and res.reason and "[controller: " in res.reason:
+                    story = res.reason[res.reason.rindex("[controller: ") + 13:].rstrip("]")
                 jobs.append(JobView(
                     cell.cell_id, d.delivery_id, res.status if res else "failed",
                     d.fault.kind if d.fault is not None and d.injected_s is not None else None, reason, terminal,
                     mine[-1][2] if mine else None, len(mine), job_ids, res.cycle_s if res else None,
-                    None if d.fault is None or d.injected_s is None else d.fault.describe()))
+                    None if d.fault is None or d.injected_s is None else d.fault.describe(), story))
         return jobs, lost, doubled
 
 
@@ -910,7 +920,7 @@ def summary(soak: Soak, jobs: list[JobView], lost: int, doubled: int, wall_s: fl
         "deliveries": len(jobs), "loaded": count["loaded"], "failed": count["failed"], "rejected": count["rejected"],
         "lost": lost, "doubled": doubled, "grasped_twice": grasped_twice,
         "jobs": [{"delivery_id": j.delivery_id, "status": j.status, "fault": j.fault, "reason": j.reason,
-                  "cell_id": j.cell_id, "fault_at": j.fault_at,
+                  "cell_id": j.cell_id, "fault_at": j.fault_at, "controller": j.controller,
                   "cycle_s": None if j.cycle_s is None else round(j.cycle_s, 3)} for j in jobs],
         "agents": agents,
         "wall_s": round(wall_s, 1),
@@ -922,6 +932,8 @@ def summary(soak: Soak, jobs: list[JobView], lost: int, doubled: int, wall_s: fl
         "skipped_faults": soak.skipped,
         "mock_events": {"total": dict(soak._event_seq), "max_between_polls": soak.max_events_between_polls},
         "seed": soak.seed, "cells": soak.n_cells, "fault_rate": soak.fault_rate,
+        "load_avg_1min": {"mean": round(sum(soak.loads) / len(soak.loads), 2) if soak.loads else None,
+                          "max": round(max(soak.loads), 2) if soak.loads else None},
         "thresholds": {"loaded_min_fraction": LOADED_MIN_FRACTION, "warmup_fraction": WARMUP_FRACTION,
                        "rss_slope_max_mb_per_100": RSS_SLOPE_MAX_MB_PER_100, "rss_min_samples": RSS_MIN_SAMPLES,
                        "fds_growth_max": FDS_GROWTH_MAX, "process_warmup_deliveries": PROCESS_WARMUP_DELIVERIES},
@@ -944,10 +956,13 @@ def table(out: dict[str, Any]) -> str:
     rows.append("")
     rows.append(f"deliveries {out['deliveries']}: loaded {out['loaded']}, failed {out['failed']}, rejected "
                 f"{out['rejected']}; lost {out['lost']}, doubled {out['doubled']}, grasped twice {out['grasped_twice']}; "
-                f"operator clears {out['operator_clears']}; {out['wall_s']:.0f} s")
+                f"operator clears {out['operator_clears']}; {out['wall_s']:.0f} s"
+                + (f"; machine load {out['load_avg_1min']['mean']} (max {out['load_avg_1min']['max']})"
+                   if out["load_avg_1min"]["mean"] is not None else ""))
     for j in out["jobs"]:
         if j["status"] != "loaded":
-            rows.append(f"  {j['delivery_id']} {j['status']} [{j['fault'] or 'no fault'}]: {j['reason']}")
+            rows.append(f"  {j['delivery_id']} {j['status']} [{j['fault'] or 'no fault'}]: {j['reason']}"
+                        + (f" [controller: {j['controller']}]" if j.get("controller") else ""))
     rows.append("holds" if out["holds"] else "DOES NOT HOLD:\n  " + "\n  ".join(out["violations"]))
     return "\n".join(rows)
 
