@@ -228,7 +228,8 @@ def _router_conf(listen: Sequence[str], connect: Sequence[str], certs_dir: Path,
         # A message over MAX_MESSAGE_BYTES is dropped before it is reassembled (zenoh's default, 1 GiB,
         # lets one hostile client make the router buffer it all).
         "transport": {"link": {"tls": _tls_block(certs_dir, with_connect=bool(connect)),
-                               "rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
+                               "rx": {"max_message_size": MAX_MESSAGE_BYTES}},
+                      "shared_memory": {"enabled": False}},  # see schemas.bus.zenoh_config_json
         "access_control": acl.conf(),
     }
     if connect:  # fast reconnect to the plant router after it restarts (zenoh-notes §2)

@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 # What ur_rtde prints on stdout when it has lost a link and starts its own reconnect loop.
 _LIB_LINK_MESSAGES = ("Reconnecting", "reconnecting", "Could not receive data", "Lost connection",
                       "closed the connection")
+RECEIVE_STALL_S = 1.0  # a receive stream (500 Hz) whose controller clock stands still this long is a lost link
 # Error texts of ur_rtde that mean the socket underneath is gone.
 _LINK_ERRORS = ("Broken pipe", "End of file", "Connection reset", "Connection refused", "not connected",
                 "Bad file descriptor")
@@ -172,6 +173,7 @@ class _Driver:
             "digital_out_bits": int(r.getActualDigitalOutputBits()),
             "async_running": bool(prog.isAsyncOperationRunning()),
             "async_op_id": int(prog.operationId()),
+            "controller_time_s": float(r.getTimestamp()),
         }
 
     def op_check_targets(self, poses: list[list[float]]) -> list[list[bool]]:
@@ -277,6 +279,7 @@ class UrDriverArm:
         self._generation = 0
         self.restarts = 0
         self.last_connect: dict | None = None
+        self._controller_clock: tuple[float, float] | None = None  # (controller time, our monotonic time)
 
     # -- lifecycle
     @property
@@ -336,6 +339,7 @@ class UrDriverArm:
 
     def _kill(self) -> None:
         self._connected = False
+        self._controller_clock = None
         p, self._proc = self._proc, None
         if p is None:
             return
@@ -401,13 +405,25 @@ class UrDriverArm:
             self._kill()
 
     # -- Arm
-    def state(self) -> ArmState:
-        d = self._call("state")
-        st = ArmState.from_dict({**d, "stamp_s": time.monotonic()})
+    def _fresh(self, d: dict) -> ArmState:
+        """An ArmState from the child's reading, or the lost link it shows: disconnected, or a receive
+        stream whose controller clock stopped (a link dropped under ur_rtde's feet, not noticed yet)."""
+        now = time.monotonic()
+        controller_time_s = d.pop("controller_time_s", None)
+        st = ArmState.from_dict({**d, "stamp_s": now})
         if not st.connected:
             # The link is gone but the child survived (receive side): restart it rather than limp on.
             raise self._lost("RTDE link lost")
+        if controller_time_s is not None:
+            last = self._controller_clock
+            if last is None or controller_time_s != last[0]:
+                self._controller_clock = (controller_time_s, now)
+            elif now - last[1] > RECEIVE_STALL_S:
+                raise self._lost(f"RTDE link lost: the receive stream stalled (no new data for {now - last[1]:.1f} s)")
         return st
+
+    def state(self) -> ArmState:
+        return self._fresh(self._call("state"))
 
     # Every op that carries a pose, speed or acceleration checks it (`checked_target`) before
     # anything is written to the child: a NaN never reaches ur_rtde or the controller.
@@ -422,9 +438,7 @@ class UrDriverArm:
     def readiness(self, poses: Sequence[Sequence[float]] = ()) -> Readiness:
         checked = [checked_target("readiness", p, pose_name=f"poses[{i}]") for i, p in enumerate(poses)]
         res = self._call("readiness", {"poses": checked})
-        st = ArmState.from_dict({**res["state"], "stamp_s": time.monotonic()})
-        if not st.connected:
-            raise self._lost("RTDE link lost")
+        st = self._fresh(res["state"])
         return Readiness(state=st, remote=bool(res["remote"]),
                          targets=tuple((bool(a), bool(b)) for a, b in res["targets"]))
 

@@ -21,6 +21,7 @@ from schemas.errors import ArmError
 log = logging.getLogger(__name__)
 
 SETTLE_S = 0.5  # a move whose program went idle this long without reaching its target ended short
+STOP_FLAGS_LAG_S = 0.05  # a program that ended is looked at again after this, for the stop behind it
 
 
 class JobStopped(Exception):
@@ -55,15 +56,40 @@ class Motion:
     def poll(self) -> ArmState:
         """The arm's state, or the exception that says why no motion may go on."""
         st = self.arm.state()
+        self._raise_stop(st)
+        if not st.program_running:
+            # A stop ends the program in the same control cycle that raises it; its safety flags
+            # may reach us a package later. Look once more before calling it something else.
+            self._stop.wait(STOP_FLAGS_LAG_S)
+            st = self.arm.state()
+            self._raise_stop(st)
+            if not st.program_running:
+                raise ArmError("the control program stopped, not by a protective or emergency stop (the "
+                               "controller watchdog, a stop on the pendant or a script error; safety mode "
+                               f"{st.safety_mode}, runtime state {st.runtime_state})")
+        return st
+
+    @staticmethod
+    def _raise_stop(st: ArmState) -> None:
         if not st.connected:
             raise ArmConnectionLost("controller not connected")
         if st.protective_stopped:
             raise ProtectiveStop(f"safety status bits 0x{st.safety_status_bits:x}, safety mode {st.safety_mode}")
         if st.emergency_stopped:
             raise ProtectiveStop(f"emergency stop (safety status bits 0x{st.safety_status_bits:x})")
-        if not st.program_running:
-            raise ArmError("the control program stopped")
-        return st
+
+    def _command(self, send: Callable[[], None]) -> None:
+        """Send a motion command; when the controller refuses it, say why (a stop that came first)."""
+        try:
+            send()
+        except ArmConnectionLost:
+            raise
+        except ArmError as e:
+            try:
+                self.poll()  # raises the stop, the lost link or the ended program behind the refusal
+            except ArmError as why:
+                raise why from e
+            raise
 
     def _sleep(self) -> None:
         if self._stop.wait(1.0 / self.cfg.robot.move_poll_hz):
@@ -77,9 +103,10 @@ class Motion:
             raise ArmError(f"refusing to move to a non-finite or malformed pose {pose}")
         self.check_stop()
         if joint:
-            self.arm.move_joint_to_pose(pose, rc.joint_speed_radps * speed_factor, rc.joint_accel_radps2 * speed_factor)
+            self._command(lambda: self.arm.move_joint_to_pose(pose, rc.joint_speed_radps * speed_factor,
+                                                              rc.joint_accel_radps2 * speed_factor))
         else:
-            self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor)
+            self._command(lambda: self.arm.move_linear(pose, rc.speed_mps * speed_factor, rc.accel_mps2 * speed_factor))
         self.on_command()
         t0 = self.clock.monotonic_s()
         idle_since: float | None = None

@@ -120,7 +120,12 @@ def zenoh_config_json(
             "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
         },
         "listen": {"endpoints": list(listen)},
-        "transport": {"link": {"rx": {"max_message_size": max_message_bytes}}},
+        # No shared memory: a subscriber maps each publisher's 16 MiB pool and keeps it after that
+        # publisher dies (seen in the chaos soak: +19 MiB and +2 fds in every subscriber per vision
+        # agent restart), and SHM payloads bypass the TLS link. Our payloads are small (a 2 Hz JPEG
+        # preview is the largest), so the network path costs nothing that matters.
+        "transport": {"link": {"rx": {"max_message_size": max_message_bytes}},
+                      "shared_memory": {"enabled": False}},
     }
     if mode == "router" or connect == ():
         conf["connect"].pop("timeout_ms")
