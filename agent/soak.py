@@ -48,7 +48,7 @@ first `PROCESS_WARMUP_DELIVERIES` (3) deliveries. It "stops growing" when
 - its RSS growth — the least-squares slope of RSS over the delivery count, × 100: MiB per 100
   deliveries — is at most `RSS_SLOPE_MAX_MB_PER_100` (2), judged over at least `RSS_MIN_SAMPLES`
   (50) samples. Over fewer, an allocator's warm-up cannot be told from a leak (the vision agent's
-  RSS floor rises in steps of ~15-60 MiB during its first ~10 deliveries, then holds), so a short
+  RSS floor rises in steps of up to ~65 MiB over its first ~40 deliveries, then holds), so a short
   run reports the RSS figures and judges the fds only.
 
 stdout: a table of the faults and the agents, then with `--json` the summary as the last line:
