@@ -315,6 +315,25 @@ class VisionAgent:
 
 # ----------------------------------------------------------------------------- pickcell vision
 
+MMAP_THRESHOLD_BYTES = 128 * 1024
+
+
+def pin_mmap_threshold(threshold_bytes: int = MMAP_THRESHOLD_BYTES) -> bool:
+    """Keep glibc's mmap threshold fixed, so every large image buffer is mapped and returned to the
+    system when freed. By default glibc raises the threshold after the first large free, and from
+    then on multi-megabyte frames come from the heap, which fragments: the vision agent's resident
+    memory stepped from ~200 to ~310 MiB over its first deliveries in the chaos soak (flat with the
+    threshold fixed). A no-op (False) where the C library has no `mallopt`."""
+    import ctypes
+    import ctypes.util
+
+    M_MMAP_THRESHOLD = -3
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, int(threshold_bytes)))
+    except (OSError, AttributeError):
+        return False
+
 
 def run_vision(config_path: Path | None, *, source: str | None, connect: list[str],
                preview_dir: Path | None, max_frames: int | None,
@@ -329,6 +348,8 @@ def run_vision(config_path: Path | None, *, source: str | None, connect: list[st
     from schemas.tls import open_bus
 
     cfg = load_config(config_path)
+    if not pin_mmap_threshold():
+        log.debug("mallopt not available: the image buffers use the C library's default threshold")
     spec = source or cfg.vision.source
     parse_spec(spec)  # a malformed spec is a user error: fail now, not retry forever
     if max_frames is not None and max_frames < 1:

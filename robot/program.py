@@ -12,7 +12,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from robot.arm import ArmState, ProtectiveStop
+from robot.arm import ArmConnectionLost, ArmState, ProtectiveStop
 from robot.motion import Motion
 from robot.planner import GraspPlan, offset_pose_z
 from schemas.cell import JobState
@@ -55,8 +55,8 @@ def grip(c: StepContext) -> None:
     c.motion.set_output(gr.close_output_bit, True)
     try:
         c.motion.wait_input(gr.held_input_bit, True, gr.close_timeout_s, "the gripper to confirm the part")
-    except ProtectiveStop:
-        raise
+    except (ProtectiveStop, ArmConnectionLost):
+        raise  # not a miss: the runner's recovery retreats slowly from the actual pose
     except ArmError:
         # Nothing held: open again and leave straight up, then fail the job.
         c.motion.set_output(gr.close_output_bit, False)

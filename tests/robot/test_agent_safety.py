@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+from robot.arm import ArmState
 from robot.journal import Journal
 from schemas import keys
 from schemas.base import now_ns
@@ -208,3 +209,33 @@ def test_intake_down_withdraws_token_and_says_so(tmp_path):
         wait_for(lambda: token not in rig.bus.tokens, 2, what="token withdrawn")
         wait_for(lambda: not last_state(rig).intake_running, 2, what="RobotState says intake is down")
         assert "robot-intake" in last_state(rig).threads_down
+
+
+def test_link_lost_while_gripping_is_a_lost_link_not_a_miss(tmp_path):
+    """No full-speed move to the planned approach after a reconnect: the slow retreat from the actual pose."""
+    with Rig(tmp_path) as rig:
+        close_bit = rig.cfg.gripper.close_output_bit
+        real_set_output, real_state = rig.arm.set_output, rig.arm.state
+        blink = []
+
+        def set_output(bit, value):
+            real_set_output(bit, value)
+            if bit == close_bit and value:
+                blink.append(True)  # the link blinks while the gripper closes
+
+        def state():
+            if blink:  # one reading says "lost"; the driver is back at once (as a restarted driver is)
+                blink.clear()
+                return ArmState(connected=False)
+            return real_state()
+
+        rig.arm.set_output, rig.arm.state = set_output, state
+        rig.deliver("d1")
+        rig.see()
+        st = rig.wait_terminal("d1")
+        assert st["state"] == "failed" and "connection lost during grip" in st["reason"], st
+        assert rig.agent.wait_idle(5)
+        rc = rig.cfg.robot
+        after_grip = moves(rig)[2:]  # approach (joint), descend, then only the recovery
+        assert len(after_grip) == 1 and after_grip[0].op == "move_linear", after_grip
+        assert after_grip[0].args[1] == pytest.approx(rc.speed_mps * rc.reduced_speed_factor)
