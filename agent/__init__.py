@@ -1,1 +1,2 @@
-"""pickcell vision agent: frame sources, colour/ArUco detection, pose, filter, Zenoh publishing."""
+"""The agents that are not the robot: `agent.vision` (the vision agent) and `agent.cell` (the cell
+tooling: CLI, simulation, benches, deploy configs)."""

@@ -33,7 +33,8 @@ from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import DeliveryEvent, JobStatus
 from schemas.config import load_config
 from schemas.errors import PickcellError
-from schemas.procs import free_port, port_open, stop_process
+from schemas.procs import cli_command, free_port, port_open, stop_process, wait_until
+from schemas.resources import example_config
 from schemas.robot import RobotState
 from schemas.stats import percentile, summary
 from schemas.vision import Detection, DetectionFrame, PixelBox
@@ -46,11 +47,7 @@ BREAKDOWN = ("queue", "detection", "checks", "journal", "command", "total")
 
 
 def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise PickcellError(f"bench robot: timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(0.01)
+    wait_until(cond, timeout_s, f"bench robot: {what}")
 
 
 def _dashboard(host: str, line: str) -> str:
@@ -68,8 +65,7 @@ def _dashboard(host: str, line: str) -> str:
 def _bench_config_text(src: Path | None, host: str, journal: Path) -> str:
     import tomlkit
 
-    repo = Path(__file__).resolve().parents[1]
-    path = src or repo / "config" / "cell.example.toml"
+    path = src or example_config()
     doc = tomlkit.parse(path.read_text(encoding="utf-8"))
     doc.setdefault("robot", tomlkit.table())["host"] = host
     doc.setdefault("pick", tomlkit.table())["journal_path"] = str(journal)
@@ -115,7 +111,6 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
     from robot.mock_ur.launcher import MockUR
     from robot.planner import grasp_point_base_m
 
-    repo = Path(__file__).resolve().parents[1]
     py = sys.executable
     tmp = Path(tempfile.mkdtemp(prefix="pickcell-bench-robot-"))
     cfg_path = tmp / "cell.toml"
@@ -141,12 +136,12 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
     mock = MockUR(BENCH_HOST, config_path=cfg_path, control_port=free_port(BENCH_HOST))
     stop_feed = threading.Event()
     try:
-        procs.append(subprocess.Popen([py, "-m", "agent.cli", "router", "--listen", endpoint], cwd=repo,
+        procs.append(subprocess.Popen([*cli_command(py), "router", "--listen", endpoint],
                                       stdout=subprocess.DEVNULL, stderr=logf, env=env))
         _wait(lambda: port_open("127.0.0.1", port), 20, "the router")
         mock.start()
-        procs.append(subprocess.Popen([py, "-m", "agent.cli", "robot", "--config", str(cfg_path), "--connect",
-                                       endpoint], cwd=repo, stdout=subprocess.DEVNULL, stderr=logf, env=env))
+        procs.append(subprocess.Popen([*cli_command(py), "robot", "--config", str(cfg_path), "--connect",
+                                       endpoint], stdout=subprocess.DEVNULL, stderr=logf, env=env))
         statuses: dict[str, JobStatus] = {}
         lock = threading.Lock()
 

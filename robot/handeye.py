@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from robot import frames, planner
+from robot import planner
+from schemas import frames
 from schemas.config_edit import edit_config, table
 
 log = logging.getLogger(__name__)
@@ -115,7 +116,7 @@ def solve(p_camera: Sequence[Sequence[float]], p_base: Sequence[Sequence[float]]
         T = refine_yaw(T, pc[:n_fit], pb[:n_fit], list(yaw_camera_rad)[:n_fit], list(yaw_base_rad)[:n_fit])
         for yc, yb in zip(yaw_camera_rad, yaw_base_rad, strict=True):
             pred = frames.direction_to_yaw(frames.transform_direction(T, frames.yaw_to_direction(yc)))
-            yaw_res.append(abs(planner.wrap_angle_rad(planner.grasp_tool_yaw_rad(yb, pred, "box") - pred)))
+            yaw_res.append(abs(frames.wrap_pi(planner.grasp_tool_yaw_rad(yb, pred, "box") - pred)))
     res = residuals(T, pc[:n_fit], pb[:n_fit])
     hold = residuals(T, pc[n_fit:], pb[n_fit:]) if holdout else np.zeros(0)
     # Rotation uncertainty: how far leave-one-out fits turn away from the full fit.

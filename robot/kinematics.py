@@ -15,7 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from robot.frames import inv
+from schemas import frames
+from schemas.frames import inv
 
 # UR5e, published DH parameters (m, rad)
 D_M = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
@@ -53,10 +54,6 @@ def fk(q_rad: Sequence[float]) -> np.ndarray:
 
 def within_joint_limits(q_rad: Sequence[float], margin_rad: float = 0.0) -> bool:
     return all(lo + margin_rad <= q <= hi - margin_rad for q, lo, hi in zip(q_rad, Q_MIN_RAD, Q_MAX_RAD, strict=True))
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def ik_all(T_base_flange: np.ndarray, q6_default_rad: float = 0.0) -> list[np.ndarray]:
@@ -104,7 +101,7 @@ def ik_all(T_base_flange: np.ndarray, q6_default_rad: float = 0.0) -> list[np.nd
                 q2 = -math.atan2(p13[1], -p13[0]) + math.asin(max(-1.0, min(1.0, a3 * math.sin(q3) / r)))
                 T34 = inv(dh_T(1, q2) @ dh_T(2, q3)) @ T14
                 q4 = math.atan2(T34[1, 0], T34[0, 0])
-                sols.append(np.array([_wrap_pi(x) for x in (q1, q2, q3, q4, q5, q6)]))
+                sols.append(np.array([frames.wrap_pi(x) for x in (q1, q2, q3, q4, q5, q6)]))
     del d1
     return sols
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot import frames
+from schemas import frames
 from schemas.config import CellConfig, HandEyeConfig, PickConfig
 from schemas.vision import Detection, DetectionFrame
 
@@ -42,11 +42,6 @@ class GraspPlan:
     confidence: float
     settled: bool
     frame_stamp_ns: int
-
-
-def wrap_angle_rad(a: float) -> float:
-    """Wrap to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def T_base_frame(frame_id: str, handeye: HandEyeConfig) -> np.ndarray:
@@ -74,19 +69,19 @@ def wrist_yaw_rad(tcp_pose: Sequence[float]) -> float:
     x_axis = R[:, 0]
     if math.hypot(x_axis[0], x_axis[1]) < 1e-6:  # tool x vertical: no meaningful yaw, take the y axis
         y_axis = R[:, 1]
-        return wrap_angle_rad(frames.direction_to_yaw(y_axis) - math.pi / 2.0)
+        return frames.wrap_pi(frames.direction_to_yaw(y_axis) - math.pi / 2.0)
     return frames.direction_to_yaw(x_axis)
 
 
 def grasp_tool_yaw_rad(part_yaw_rad: float, current_wrist_yaw_rad: float, shape: str) -> float:
     """The tool yaw to close on a part: along its width axis, the equivalent yaw nearest the wrist."""
     if shape == "cylinder":
-        return wrap_angle_rad(current_wrist_yaw_rad)
+        return frames.wrap_pi(current_wrist_yaw_rad)
     # A parallel gripper on a box: yaw and yaw + pi close on the same faces.
     candidates = [part_yaw_rad + k * math.pi for k in range(-3, 4)]
-    best = min(candidates, key=lambda y: abs(wrap_angle_rad(y - current_wrist_yaw_rad)))
+    best = min(candidates, key=lambda y: abs(frames.wrap_pi(y - current_wrist_yaw_rad)))
     # Express it as the angle nearest the wrist (not wrapped), so the wrist turns the short way.
-    return current_wrist_yaw_rad + wrap_angle_rad(best - current_wrist_yaw_rad)
+    return current_wrist_yaw_rad + frames.wrap_pi(best - current_wrist_yaw_rad)
 
 
 def tool_down_pose(p_base_m: Sequence[float] | np.ndarray, tool_yaw_rad: float) -> list[float]:

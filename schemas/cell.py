@@ -28,7 +28,7 @@ class DeliveryEvent(Message):
     detection frame stamped after it (less `[pick] detection_lead_s`).
 
     Acknowledgement protocol (no delivery lost or doubled when the network or the router blinks):
-    - the sender (AMR bridge, delivery simulator: `agent.amr.DeliveryTracker`) publishes the event
+    - the sender (AMR bridge, delivery simulator: `agent.cell.amr.DeliveryTracker`) publishes the event
       reliably (congestion BLOCK) and re-publishes the identical event every `retry_s` until it sees
       a `JobStatus` with this `delivery_id` on `pickcell/{cell_id}/jobs/*`;
     - the robot agent journals the delivery durably (SQLite, keyed by `delivery_id`) before it

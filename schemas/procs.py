@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import socket
 import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+from schemas.errors import PickcellError
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -33,3 +38,27 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
             proc.kill()
             proc.wait(timeout_s)
     return proc.returncode
+
+
+CLI_MODULE = "agent.cell.cli"
+
+
+def cli_command(python: str = sys.executable) -> list[str]:
+    """The command line that runs `pickcell` in this interpreter (children use the same install)."""
+    return [python, "-m", CLI_MODULE]
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float, what: str, *, interval_s: float = 0.01,
+               alive: subprocess.Popen | None = None) -> object:
+    """Poll `cond` until it returns something truthy (returned); `PickcellError` naming `what` after
+    `timeout_s`, or at once when the process `alive` has exited."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        if alive is not None and alive.poll() is not None:
+            raise PickcellError(f"{what}: the process exited with code {alive.returncode}")
+        if time.monotonic() > deadline:
+            raise PickcellError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(interval_s)

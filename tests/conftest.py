@@ -19,7 +19,7 @@ EXAMPLE_CONFIG = REPO / "config" / "cell.example.toml"
 
 def pickcell_cmd() -> list[str]:
     """Run the CLI from this interpreter (the venv the tests run in)."""
-    return [sys.executable, "-m", "agent.cli"]
+    return [sys.executable, "-m", "agent.cell.cli"]
 
 
 def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: float = 0.01, what: str = "condition"):

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur import motion as M
 from robot.mock_ur.events import Emit
+from schemas import frames as F
 from schemas.config import MockConfig
 
 _ZERO_TWIST = (0.0,) * 6

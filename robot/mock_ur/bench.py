@@ -17,17 +17,10 @@ from typing import Any
 
 from robot.mock_ur.launcher import MockUR
 from robot.mock_ur.rawclient import RECEIVE_VARIABLES, RawRtdeClient
+from schemas.stats import summary as percentiles
 
 JITTER_P99_LIMIT_S = 0.002
 CPU_LIMIT = 0.25
-
-
-def _percentiles(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-    v = sorted(values)
-    n = len(v)
-    return {"n": n, "p50": v[n // 2], "p99": v[min(n - 1, int(n * 0.99))], "max": v[-1]}
 
 
 def _sleep_loop(rate_hz: float, duration_s: float, out: Any) -> None:
@@ -82,7 +75,7 @@ def run_bench_mock_ur(duration_s: float = 10.0, host: str = "127.0.0.250", clien
     p.start()
     base_stamps = q.get(timeout=duration_s + 30)
     p.join()
-    base = _percentiles(_jitter(base_stamps, period))
+    base = percentiles(_jitter(base_stamps, period))
 
     warmup_s = 1.0
     with MockUR(host) as mock:
@@ -99,8 +92,8 @@ def run_bench_mock_ur(duration_s: float = 10.0, host: str = "127.0.0.250", clien
             pr.join(10)
         stats = mock.control.stats()
     cpu = (c1 - c0) / (w1 - w0)
-    per_client = [_percentiles(_jitter(s, period)) for s in results]
-    all_j = _percentiles([j for s in results for j in _jitter(s, period)])
+    per_client = [percentiles(_jitter(s, period)) for s in results]
+    all_j = percentiles([j for s in results for j in _jitter(s, period)])
     received = [len(s) for s in results]
     ok = all_j["p99"] <= JITTER_P99_LIMIT_S and cpu < CPU_LIMIT
     summary = {

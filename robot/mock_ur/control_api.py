@@ -13,6 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from schemas.stats import percentile
+
 if TYPE_CHECKING:
     from robot.mock_ur.server import MockServer
 
@@ -74,11 +76,10 @@ def _events(server: MockServer, args: Args) -> Any:
 
 @_op("stats")
 def _stats(server: MockServer, args: Args) -> Any:
-    late = sorted(server.ctl.tick_late_s)
+    late = list(server.ctl.tick_late_s)
     n = len(late)
-    return {"ticks": n, "late_p50_s": late[n // 2] if n else None,
-            "late_p99_s": late[min(n - 1, int(n * 0.99))] if n else None,
-            "late_max_s": late[-1] if n else None}
+    return {"ticks": n, "late_p50_s": percentile(late, 50) if n else None,
+            "late_p99_s": percentile(late, 99) if n else None, "late_max_s": max(late) if n else None}
 
 
 # ---------------------------------------------------------------------- the world

@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur import motion as M
 from robot.mock_ur import outputs
@@ -38,6 +37,7 @@ from robot.mock_ur.registers import DONE, READY, Registers
 from robot.mock_ur.safety import Safety
 from robot.mock_ur.script import ControlScript
 from robot.mock_ur.world import World
+from schemas import frames as F
 from schemas.config import CellConfig
 
 log = logging.getLogger(__name__)

@@ -25,7 +25,6 @@ from schemas.errors import ArmError
 from schemas.procs import port_open, stop_process
 
 PORTS = (29999, 30001, 30002, 30003, 30004)
-REPO = Path(__file__).resolve().parents[2]
 
 
 class MockUR:
@@ -47,7 +46,7 @@ class MockUR:
         return self.proc.pid if self.proc is not None else None
 
     def command(self) -> list[str]:
-        cmd = [self.python, "-m", "agent.cli"]
+        cmd = [self.python, "-m", "agent.cell.cli"]
         if self.verbose:
             cmd.append("-v")
         cmd += ["mock-ur", "--host", self.host, "--control-port", str(self.control_port)]
@@ -72,8 +71,7 @@ class MockUR:
                            "there; use another 127.0.0.x")
         self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - lives as long as the child
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen(self.command(), cwd=REPO, stdin=subprocess.DEVNULL,
+        self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
                                      stdout=subprocess.DEVNULL, stderr=self._stderr, env=env)
         deadline = time.monotonic() + self.startup_timeout_s
         while True:

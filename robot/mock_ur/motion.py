@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot import frames as F
 from robot import kinematics as K
+from schemas import frames as F
 
 # Orientation limits for moveL when rotation, not translation, dominates a move (UR's own
 # controller uses the tool speed for both; an equivalent lever arm of 0.1 m is our choice).

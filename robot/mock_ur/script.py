@@ -17,13 +17,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur import motion as M
 from robot.mock_ur.commands import NOT_MODELLED, REALTIME, Command, non_finite_arg
 from robot.mock_ur.program import PathLeg
 from robot.mock_ur.registers import DONE, READY, Registers
 from robot.mock_ur.safety import Watchdog
+from schemas import frames as F
 
 if TYPE_CHECKING:
     from robot.mock_ur.controller import Controller

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from robot import frames as F
 from robot.mock_ur.events import Emit
+from schemas import frames as F
 from schemas.config import GripperConfig, MillConfig, MockConfig
 
 

@@ -43,7 +43,7 @@ def test_agent_with_tls_but_no_identity_is_a_one_line_error(certs):
 
 
 def test_robot_agent_acknowledges_a_delivery_through_the_tls_router(cell_router, certs, tmp_path):
-    from agent.amr import DeliveryTracker
+    from agent.cell.amr import DeliveryTracker
     from robot.mock_ur.launcher import MockUR
 
     host = "127.0.0.41"

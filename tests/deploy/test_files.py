@@ -11,7 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from agent.router import ROLES, cell_router_config, identity_cn, plant_router_config, render_json5
+from agent.cell.router import (
+    ROLES,
+    cell_router_config,
+    identity_cn,
+    plant_router_config,
+    render_json5,
+)
 from schemas import keys
 from schemas.errors import ConfigError
 from tests.conftest import REPO, pickcell_cmd

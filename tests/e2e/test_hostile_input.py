@@ -1,7 +1,7 @@
 """Hostile input against the running cell, every part real (issue 8, item 2).
 
 A `pickcell router` child on loopback, a mock UR controller, `pickcell robot` and `pickcell vision
---source mock:HOST` as child processes (`agent.sim.Simulation` with no deliveries of its own). From
+--source mock:HOST` as child processes (`agent.cell.sim.Simulation` with no deliveries of its own). From
 this process a raw zenoh session attacks both agents, one attack at a time:
 
 1. bad ids: DeliveryEvents whose `delivery_id` is "a/b", "*", 500 characters or "", or whose
@@ -52,7 +52,7 @@ from pathlib import Path
 import pytest
 import tomlkit
 
-from agent.sim import Simulation
+from agent.cell.sim import Simulation
 from schemas import keys
 from schemas.base import now_ns
 from schemas.bus import ZenohBus, zenoh_config_json
@@ -74,7 +74,7 @@ RSS_SLACK_MB = 100.0
 RATE_FRACTION = 0.9
 MAX_GAP_S = 1.0  # neither stream may stall this long within an attack window
 HUGE_BYTES = 256 << 20  # one payload far over the transport's cap (schemas.bus.MAX_MESSAGE_BYTES)
-RESEND_S = 0.2  # a sender re-publishes an unacknowledged delivery this often (agent.amr: 0.5 s)
+RESEND_S = 0.2  # a sender re-publishes an unacknowledged delivery this often (agent.cell.amr: 0.5 s)
 
 
 def rss_mb(pid: int) -> float:

@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from agent.sim import Simulation
+from agent.cell.sim import Simulation
 from tests.conftest import REPO, pickcell_cmd
 
 pytestmark = pytest.mark.integration
@@ -62,7 +62,7 @@ def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
 
     import tomlkit
 
-    from robot import frames as F
+    from schemas import frames as F
 
     doc = tomlkit.parse((REPO / "config" / "cell.example.toml").read_text())
     T_true = np.array(doc["synthetic"]["T_table_camera"], float)

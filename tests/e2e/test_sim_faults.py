@@ -1,7 +1,7 @@
 """End-to-end fault tests of the simulated cell: every part real (router, mock UR via ur_rtde,
 vision and robot agents as separate processes talking over Zenoh).
 
-Each test drives `agent.sim.Simulation` one delivery at a time and injects its fault mid-run.
+Each test drives `agent.cell.sim.Simulation` one delivery at a time and injects its fault mid-run.
 The `time.sleep` calls below are the faults' durations (how long the router or the camera stays
 away), never synchronisation: every wait for a result is `wait_for` on a condition.
 """
@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from agent.sim import Child, Simulation, _cli
+from agent.cell.sim import Child, Simulation, _cli
 from schemas.cell import JobState
 from tests.conftest import wait_for
 

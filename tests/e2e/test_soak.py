@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.soak import FAULT_KINDS
+from agent.cell.soak import FAULT_KINDS
 from tests.conftest import REPO, pickcell_cmd, wait_for
 
 pytestmark = pytest.mark.integration

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from robot import frames as F
+from schemas import frames as F
 
 
 def _random_T(rng):

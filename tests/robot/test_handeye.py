@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from robot import frames, handeye
+from robot import handeye
+from schemas import frames
 from schemas.config import load_config
 from tests.conftest import EXAMPLE_CONFIG
 
@@ -65,8 +66,8 @@ def test_yaw_refinement_keeps_solution():
 def test_end_to_end_synthetic_camera_and_detector():
     """Render the held puck at each TCP position through the true camera pose, detect it, solve."""
     cv2 = pytest.importorskip("cv2")  # noqa: F841
-    synthetic = pytest.importorskip("agent.camera.synthetic")
-    detect = pytest.importorskip("agent.detect")
+    synthetic = pytest.importorskip("agent.vision.camera.synthetic")
+    from tests.vision._vision_helpers import detect_camera
     cfg = load_config(EXAMPLE_CONFIG)
     spec = cfg.objects[0]
     T_table_camera_true = T_TRUE  # the simulated cell's table frame is the base frame
@@ -79,7 +80,7 @@ def test_end_to_end_synthetic_camera_and_detector():
         obj = synthetic.SceneObject(spec=spec, x_m=top[0], y_m=top[1], yaw_rad=0.0,
                                     base_z_m=top[2] - spec.thickness_m)
         img, truth = synthetic.render_scene(cfg, [obj], T_table_camera_true, rng, markers=False)
-        found = detect.detect_camera(img, cfg)
+        found = detect_camera(img, cfg)
         assert found, f"target not detected at {top}"
         p_cam.append(found[0].position_m)
         p_base.append(top)

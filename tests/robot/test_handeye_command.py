@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 import tomlkit
 
-from robot import frames
 from robot.handeye import run_calibrate_handeye
-from schemas import keys
+from schemas import frames, keys
 from schemas.base import now_ns
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.config import load_config
@@ -25,8 +24,8 @@ T_TRUE = frames.make_T(frames.rot_x(math.pi) @ frames.rot_z(0.02) @ frames.rot_x
 
 
 def test_calibrate_handeye_command(tmp_path, router_endpoint, mock_ur_factory, capsys):
-    synthetic = pytest.importorskip("agent.camera.synthetic")
-    detect = pytest.importorskip("agent.detect")
+    synthetic = pytest.importorskip("agent.vision.camera.synthetic")
+    from tests.vision._vision_helpers import detect_camera
     host = "127.0.42.9"
     doc = tomlkit.parse(EXAMPLE_CONFIG.read_text())
     doc["robot"]["host"] = host
@@ -44,7 +43,7 @@ def test_calibrate_handeye_command(tmp_path, router_endpoint, mock_ur_factory, c
         top = frames.transform_point(frames.pose_to_T(tcp), cfg.handeye.target_offset_m)
         obj = synthetic.SceneObject(spec=spec, x_m=top[0], y_m=top[1], base_z_m=top[2] - spec.thickness_m)
         img, _ = synthetic.render_scene(cfg, [obj], T_TRUE, rng, markers=False)
-        found = detect.detect_camera(img, cfg)
+        found = detect_camera(img, cfg)
         if not found:
             return None
         m = found[0]

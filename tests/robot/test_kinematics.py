@@ -2,8 +2,8 @@ import math
 
 import numpy as np
 
-from robot import frames as F
 from robot import kinematics as K
+from schemas import frames as F
 
 
 def test_fk_home_matches_the_published_ur5e_geometry():

@@ -8,9 +8,9 @@ import time
 import numpy as np
 import pytest
 
-from robot import frames as F
 from robot import kinematics as K
 from robot.mock_ur.rawclient import RawRtdeClient
+from schemas import frames as F
 from schemas.config import RobotConfig
 from tests.conftest import wait_for
 
@@ -249,7 +249,7 @@ def test_kinematics_queries_and_safety_limit_queries(fresh, recv, ctl):
     p2 = ctl.getForwardKinematics(q2, [0.0] * 6)
     assert _pos_err_m(p2, K.fk(q2)[:3, 3]) < 1e-9
     sol = ctl.getInverseKinematics(p2, q2)
-    # 1e-4: p2's rotation vector comes through robot.frames.R_to_rotvec, ~1e-5 rad off near pi
+    # 1e-4: p2's rotation vector comes through schemas.frames.R_to_rotvec, ~1e-5 rad off near pi
     np.testing.assert_allclose(sol, q2, atol=1e-4)
     assert ctl.getInverseKinematicsHasSolution(p2, q2)
     assert not ctl.getInverseKinematicsHasSolution([1.5, 0.0, 0.3, 0.0, 3.14, 0.0], q)

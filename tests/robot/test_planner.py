@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from robot import frames, planner
+from robot import planner
 from robot.checks import Pick, Refusal, check_pick
+from schemas import frames
 from schemas.config import load_config, parse_config
 from schemas.vision import Detection, DetectionFrame, PixelBox
 from tests.conftest import EXAMPLE_CONFIG

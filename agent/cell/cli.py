@@ -1,0 +1,435 @@
+"""`pickcell`: the command line of the cell. Each command's logic lives in its own module
+(`run_*` functions callable from tests); this file only maps flags onto them, importing lazily so
+that `pickcell --help` stays fast.
+
+Logs go to stderr, data (JSON lines) to stdout. A user error prints one line on stderr and exits 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from agent.vision.camera.factory import register_source
+from schemas.errors import PickcellError
+
+
+def _open_mock_source(arg: str, cfg: object) -> object:
+    from agent.cell.world_camera import open_mock_source
+
+    return open_mock_source(arg, cfg)  # type: ignore[arg-type]
+
+
+# The simulation's camera (`mock:HOST[:PORT]`) renders the mock controller's world: it belongs to
+# the cell tooling, not to the vision agent, which gets it through its source registry.
+register_source("mock", _open_mock_source, "mock:HOST[:PORT]")  # type: ignore[arg-type]
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="pickcell: vision-guided pick-and-load for robot cells.")
+schemas_app = typer.Typer(no_args_is_help=True, help="Message schemas.")
+calibrate_app = typer.Typer(no_args_is_help=True, help="Calibration: linear per-axis, camera intrinsics, hand-eye.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: print the figures the issues ask for.")
+deploy_app = typer.Typer(no_args_is_help=True, help="Deploy files: router configs with mutual TLS and access control.")
+app.add_typer(schemas_app, name="schemas")
+app.add_typer(deploy_app, name="deploy")
+app.add_typer(calibrate_app, name="calibrate")
+app.add_typer(bench_app, name="bench")
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="Cell config (TOML).")]
+ConnectOpt = Annotated[list[str] | None, typer.Option("--connect", "-e", help="Zenoh endpoint (repeatable).")]
+# Mutual TLS for agents (README, Deploy): pass both to schemas.tls.bus_config / open_bus.
+TlsDirOpt = Annotated[Path | None, typer.Option(
+    "--tls", envvar="PICKCELL_TLS_DIR",
+    help="Certificate dir from deploy/make-certs.sh: uses DIR/ca.pem, DIR/NAME.pem, DIR/NAME.key.")]
+IdentityOpt = Annotated[str | None, typer.Option(
+    "--identity", envvar="PICKCELL_IDENTITY", help="Identity NAME in the --tls dir: vision, robot, amr, monitor.")]
+
+
+@app.callback()
+def _root(verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More logs (stderr).")] = 0,
+          quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")] = False) -> None:
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose + 1, 2)]
+    logging.basicConfig(level=level, stream=sys.stderr, force=True,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+# ----------------------------------------------------------------------------- schemas
+
+
+@schemas_app.command("export")
+def schemas_export(directory: Annotated[Path, typer.Argument(help="Where to write *.schema.json.")]) -> None:
+    """Write the JSON Schema of every message, for consumers in other languages."""
+    from schemas.export import export_schemas
+
+    for path in export_schemas(directory):
+        typer.echo(str(path))
+
+
+@app.command("check-config")
+def check_config(config: Annotated[Path, typer.Argument(help="Cell config (TOML) to validate.")]) -> None:
+    """Validate a cell config; print the resolved config as JSON on stdout."""
+    from schemas.config import load_config
+
+    typer.echo(load_config(config).model_dump_json())
+
+
+# ----------------------------------------------------------------------------- vision
+
+
+@app.command()
+def detect(
+    images: Annotated[list[Path], typer.Argument(help="Image files.")],
+    config: ConfigOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="One DetectionFrame JSON line per image.")] = False,
+    annotate: Annotated[Path | None, typer.Option("--annotate", help="Write annotated images here.")] = None,
+) -> None:
+    """Detect the configured objects in image files."""
+    from agent.vision.detect_cmd import run_detect
+
+    raise typer.Exit(run_detect(images, config, json_out=json_out, annotate_dir=annotate))
+
+
+@app.command()
+def vision(
+    config: ConfigOpt = None,
+    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | stream:URL | folder:PATH")] = None,
+    connect: ConnectOpt = None,
+    preview_dir: Annotated[Path | None, typer.Option("--preview-dir", help="Save annotated previews here.")] = None,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Run the vision agent: publish DetectionFrames on pickcell/{cell_id}/vision/detections."""
+    from agent.vision.node import run_vision
+
+    run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames,
+               tls_dir=tls, identity=identity)
+
+
+@app.command()
+def grab(
+    out: Annotated[Path, typer.Option("--out", help="Folder for the PNG files.")],
+    config: ConfigOpt = None,
+    source: Annotated[str | None, typer.Option(help="synthetic | device:N | file:PATH | stream:URL | folder:PATH")] = None,
+    count: Annotated[int, typer.Option(help="Frames to save.")] = 1,
+) -> None:
+    """Save frames from a source as PNG files (e.g. checkerboard views for calibrate camera)."""
+    from agent.vision.grab import run_grab
+
+    run_grab(config, source, out, count)
+
+
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="Endpoint to listen on (repeatable).")] = None,
+    connect: ConnectOpt = None,
+    zenoh_config: Annotated[Path | None, typer.Option(
+        "--zenoh-config", help="A zenoh JSON5 config file (TLS, ACL), e.g. from `pickcell deploy router-config`; "
+        "its endpoints are kept unless --listen/--connect are given.")] = None,
+) -> None:
+    """Run a Zenoh router until SIGINT/SIGTERM."""
+    from agent.cell.router import run_router
+
+    default_listen = [] if zenoh_config is not None else ["tcp/127.0.0.1:7447"]
+    run_router(listen or default_listen, connect or [], zenoh_config)
+
+
+@deploy_app.command("router-config")
+def deploy_router_config(
+    cell: Annotated[str, typer.Option("--cell", help="Cell id (as in [cell].id).")],
+    certs: Annotated[Path, typer.Option("--certs", help="Certificate dir on the router host (make-certs.sh --out).")],
+    listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="tls/ endpoint (repeatable).")] = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", "-e", help="tls/ endpoint of the plant router to join (repeatable).")] = None,
+    plant: Annotated[str, typer.Option("--plant", help="Plant id: the plant router's CN is router.PLANT.")] = "plant",
+) -> None:
+    """Print a cell router's zenoh config (JSON5): mutual TLS, default-deny ACL per identity."""
+    from agent.cell.router import cell_router_config, render_json5
+
+    conf = cell_router_config(cell, certs, listen or ["tls/0.0.0.0:7447"], connect or [], plant)
+    typer.echo(render_json5(conf, f"Cell router of {cell}: generated by `pickcell deploy router-config`.\n"
+                            "Run it with `pickcell router --zenoh-config THIS_FILE`."), nl=False)
+
+
+@deploy_app.command("plant-config")
+def deploy_plant_config(
+    cells: Annotated[list[str], typer.Option("--cell", help="Cell id whose router joins (repeatable).")],
+    certs: Annotated[Path, typer.Option("--certs", help="Certificate dir on the plant router host.")],
+    listen: Annotated[list[str] | None, typer.Option("--listen", "-l", help="tls/ endpoint (repeatable).")] = None,
+    plant: Annotated[str, typer.Option("--plant", help="Plant id (the CN of this router is router.PLANT).")] = "plant",
+) -> None:
+    """Print the plant router's zenoh config (JSON5) that the cell routers join."""
+    from agent.cell.router import plant_router_config, render_json5
+
+    conf = plant_router_config(cells, certs, listen or ["tls/0.0.0.0:7447"], plant)
+    typer.echo(render_json5(conf, f"Plant router {plant} for cells {', '.join(cells)}: generated by "
+                            "`pickcell deploy plant-config`.\nRun it with `pickcell router --zenoh-config THIS_FILE`."),
+               nl=False)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="An image file (one scene) or a directory (dataset).")],
+    config: ConfigOpt = None,
+    count: Annotated[int, typer.Option(help="Scenes; > 1 writes a dataset (images + truth.csv).")] = 1,
+    seed: Annotated[int | None, typer.Option(help="Random seed (default: synthetic.seed).")] = None,
+    objects: Annotated[int | None, typer.Option(help="Objects per random scene.")] = None,
+) -> None:
+    """Render synthetic camera images (and their ground truth) from the config."""
+    from agent.vision.synth_cmd import run_synth
+
+    for path in run_synth(config, out, count=count, seed=seed, objects=objects):
+        typer.echo(str(path))
+
+
+@app.command("eval")
+def eval_cmd(
+    config: ConfigOpt = None,
+    dataset: Annotated[Path | None, typer.Option(help="Folder of images + truth.csv.")] = None,
+    synthetic: Annotated[int | None, typer.Option(help="Evaluate on N synthetic scenes.")] = None,
+    mode: Annotated[str, typer.Option(help="camera | workspace (synthetic only).")] = "camera",
+    seed: Annotated[int, typer.Option(help="Random seed of the synthetic scenes.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the tables as one JSON line.")] = False,
+) -> None:
+    """Accuracy tables of the seeds (000 Table 1, 001 Table 2)."""
+    from agent.vision.evaluate import run_eval
+
+    raise typer.Exit(run_eval(config, dataset=dataset, synthetic=synthetic, mode=mode, seed=seed, json_out=json_out))
+
+
+@calibrate_app.command("linear")
+def calibrate_linear(
+    csv: Annotated[Path, typer.Argument(help="CSV with columns true,measured.")],
+    axis: Annotated[str, typer.Option(help="x | y | z")],
+    config: ConfigOpt = None,
+    plot: Annotated[Path | None, typer.Option(help="Where to save the plot (default: next to the CSV).")] = None,
+) -> None:
+    """Fit seed equation (2), x = (y − d)/k, and write k and d into the config."""
+    from agent.vision.calibration import run_calibrate_linear
+
+    run_calibrate_linear(csv, axis, config, plot)
+
+
+@calibrate_app.command("camera")
+def calibrate_camera(
+    images: Annotated[list[Path], typer.Argument(help="Checkerboard images.")],
+    board: Annotated[str, typer.Option(help="Inner corners, COLSxROWS, e.g. 9x6.")],
+    square_m: Annotated[float, typer.Option("--square-m", help="Square side in metres.")],
+    config: ConfigOpt = None,
+) -> None:
+    """Calibrate the intrinsics from checkerboard images; write fx, fy, cx, cy, dist."""
+    from agent.vision.calibration import run_calibrate_camera
+
+    run_calibrate_camera(images, board, square_m, config)
+
+
+@bench_app.command("node")
+def bench_node(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds of frames counted.")] = 5.0,
+    queries: Annotated[int, typer.Option(help="`latest` queries timed.")] = 200,
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON line.")] = False,
+) -> None:
+    """`pickcell vision --source synthetic` through a router: frames/s and latest-query latency."""
+    from agent.cell.bench_node import run_bench_node
+
+    run_bench_node(config, duration_s=duration_s, queries=queries, json_out=json_out)
+
+
+@bench_app.command("vision")
+def bench_vision(
+    frames: Annotated[int, typer.Option(help="Frames per resolution.")] = 300,
+    config: ConfigOpt = None,
+    files: Annotated[int, typer.Option(help="1280x720 files for the process-to-process run.")] = 300,
+) -> None:
+    """Per-frame latency at 640x480 and 1280x720 against the bare seed pipeline."""
+    from agent.vision.bench import run_bench_vision
+
+    run_bench_vision(frames, config, files=files)
+
+
+@bench_app.command("e2e")
+def bench_e2e(
+    config: ConfigOpt = None,
+    frames: Annotated[int, typer.Option(help="Frames for the capture-to-robot latency.")] = 300,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds per router-load run.")] = 5.0,
+    cells: Annotated[str, typer.Option(help="Comma-separated K values for the router load.")] = "1,4,16",
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON line.")] = False,
+) -> None:
+    """Frame capture -> detection at a router client (p50, p99) and router load with K cells at 30 Hz."""
+    from agent.cell.bench_e2e import run_bench_e2e
+
+    run_bench_e2e(config, frames=frames, duration_s=duration_s,
+                  cells=tuple(int(c) for c in cells.split(",") if c.strip()), json_out=json_out)
+
+
+@app.command()
+def deliver(
+    delivery_id: Annotated[str, typer.Argument(help="The delivery's id (idempotent: repeats never pick twice).")],
+    config: ConfigOpt = None,
+    label: Annotated[str | None, typer.Option(help="Expected object name.")] = None,
+    connect: ConnectOpt = None,
+    wait: Annotated[bool, typer.Option(help="Wait for the job's end; exit 0 only if loaded.")] = False,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", help="Seconds to wait for the ack (and the end).")] = 60.0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """The AMR bridge: announce a delivery on pickcell/{cell_id}/amr/delivery until the robot agent acknowledges it."""
+    from agent.cell.amr import run_deliver
+
+    raise typer.Exit(run_deliver(config, delivery_id, label=label, connect=connect or [], wait=wait,
+                                 timeout_s=timeout_s, tls_dir=tls, identity=identity))
+
+
+@app.command("clear-attention")
+def clear_attention(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    note: Annotated[str | None, typer.Option(help="What the operator did (logged by the agent).")] = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", help="Seconds to wait for the robot agent.")] = 5.0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Tell the robot agent the arm is clear after it found no safe retreat (RobotState attention)."""
+    from agent.cell.attention import run_clear_attention
+
+    raise typer.Exit(run_clear_attention(config, connect=connect or [], note=note, timeout_s=timeout_s, tls_dir=tls,
+                                         identity=identity))
+
+
+@app.command()
+def sim(
+    config: ConfigOpt = None,
+    deliveries: Annotated[int, typer.Option(help="Deliveries per cell.")] = 3,
+    seed: Annotated[int, typer.Option(help="Seed of the delivery poses (reproducible runs).")] = 0,
+    cells: Annotated[int, typer.Option(help="Cells, each with its own mock on 127.0.0.x, agents and cell id.")] = 1,
+    connect: ConnectOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Last stdout line: the run's summary as JSON.")] = False,
+    calibrate: Annotated[bool, typer.Option(help="Run the hand-eye calibration in the simulation first.")] = False,
+    workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
+    base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
+    preview_dir: Annotated[Path | None, typer.Option(help="Save the annotated preview stream here.")] = None,
+) -> None:
+    """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
+    from agent.cell.sim import run_sim
+
+    raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
+                             json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
+                             preview_dir=preview_dir))
+
+
+@app.command()
+def soak(
+    deliveries: Annotated[int, typer.Option(help="Deliveries per cell.")] = 20,
+    seed: Annotated[int, typer.Option(help="Seed of the fault schedule and the delivery poses.")] = 0,
+    cells: Annotated[int, typer.Option(help="Cells, each with its own mock on 127.0.0.x, agents and cell id.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Last stdout line: the run's summary as JSON.")] = False,
+    config: ConfigOpt = None,
+    workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
+    base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
+    fault_rate: Annotated[float, typer.Option(
+        "--fault-rate", help="Share of the deliveries hit by a fault (at least one per kind while <= 55 %).")] = 0.25,
+    faults: Annotated[str | None, typer.Option(
+        help="Comma-separated fault kinds to draw from (default: all of them).")] = None,
+) -> None:
+    """Seeded chaos soak: the simulated cell under a schedule of faults; exit 0 only when the run holds."""
+    from agent.cell.soak import run_soak
+
+    kinds = tuple(k.strip() for k in faults.split(",") if k.strip()) if faults is not None else None
+    raise typer.Exit(run_soak(config, deliveries=deliveries, seed=seed, cells=cells, json_out=json_out,
+                              workdir=workdir, base_host=base_host, fault_rate=fault_rate, kinds=kinds))
+
+
+# ----------------------------------------------------------------------------- robot
+
+
+@app.command("mock-ur")
+def mock_ur(
+    host: Annotated[str, typer.Option(help="Address to serve on (127.0.0.x).")] = "127.0.0.1",
+    config: ConfigOpt = None,
+    faults: Annotated[str | None, typer.Option(help="Faults, ';'-separated name[:key=value,...], e.g. 'pstop_next_move;slow_moves:factor=3'.")] = None,
+    control_port: Annotated[int, typer.Option(help="Port of the mock's own control API (world, faults).")] = 30100,
+) -> None:
+    """Serve a mock UR e-Series controller (dashboard, script ports, RTDE) until SIGINT/SIGTERM."""
+    from robot.mock_ur.server import run_mock_ur
+
+    run_mock_ur(host, config, faults, control_port)
+
+
+# ----------------------------------------------------------------------------- robot agent
+
+
+@app.command("robot")
+def robot_cmd(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Log each target and check; move nothing.")] = False,
+    journal: Annotated[Path | None, typer.Option(help="Job journal (SQLite); default: the config's pick.journal_path.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Run the robot agent: DeliveryEvent -> pick -> load the mill; JobStatus on pickcell/{cell_id}/jobs/*."""
+    from robot.node import run_robot
+
+    run_robot(config, connect or [], dry_run=dry_run, journal_path=str(journal) if journal else None,
+              tls_dir=tls, identity=identity)
+
+
+def _calibrate_handeye(
+    config: Annotated[Path, typer.Option("--config", "-c", help="Cell config (TOML); the result is written here.")],
+    connect: ConnectOpt = None,
+    poses: Annotated[int, typer.Option(help="Poses in the fit.")] = 12,
+    holdout: Annotated[int, typer.Option(help="Extra poses kept out of the fit, as the check.")] = 2,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List the poses; move nothing.")] = False,
+) -> None:
+    """Eye-to-hand calibration: move the held target through a grid, solve T_base_camera, gate, write back."""
+    from robot.handeye import run_calibrate_handeye
+
+    raise typer.Exit(run_calibrate_handeye(config, connect or [], poses=poses, holdout=holdout, dry_run=dry_run))
+
+
+calibrate_app.command("handeye")(_calibrate_handeye)
+calibrate_app.command("hand-eye", hidden=True)(_calibrate_handeye)
+
+
+@bench_app.command("robot")
+def bench_robot(
+    deliveries: Annotated[int, typer.Option(help="Deliveries (one full job each).")] = 30,
+    config: ConfigOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """Delivery event -> first motion command (p50/p99), with a settled detection at hand; zenoh baseline."""
+    from robot.bench import run_bench_robot
+
+    raise typer.Exit(run_bench_robot(deliveries, config, json_out=json_out))
+
+
+@bench_app.command("mock-ur")
+def bench_mock_ur(
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Measurement time.")] = 10.0,
+    host: Annotated[str, typer.Option(help="Loopback address for the benchmark's mock.")] = "127.0.0.250",
+    clients: Annotated[int, typer.Option(help="RTDE clients, each in its own process.")] = 3,
+    rate_hz: Annotated[float, typer.Option("--rate-hz", help="Requested stream frequency.")] = 500.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """Mock UR RTDE stream to N clients: inter-arrival jitter p99 and the mock's CPU, vs an idle sleep loop."""
+    from robot.mock_ur.bench import run_bench_mock_ur
+
+    raise typer.Exit(run_bench_mock_ur(duration_s, host, clients, rate_hz, json_out=json_out))
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and exit code 2."""
+    try:
+        app()  # standalone: typer/click handle usage errors (exit 2) and ^C themselves
+    except PickcellError as e:
+        print(f"pickcell: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

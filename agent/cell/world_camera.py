@@ -1,0 +1,142 @@
+"""`mock:HOST:PORT` frame source: the synthetic camera rendering the mock controller's world.
+
+The simulation's world lives in `pickcell mock-ur` (parts with their true poses, the gripper, the
+mill). This source reads it over the mock's control API and renders the parts lying on the table
+and a part held still in the gripper (not one carried by a moving arm, nor those inside the
+mill) through the
+camera's *true* pose (`synthetic.T_table_camera`; in the simulated cell the table frame is the
+robot base frame). The noise-free image is rendered again only when the visible scene changes;
+each frame gets sensor noise from `NoiseBank` (< 1 ms).
+
+A control API that does not answer is a camera failure (`CameraError`): the vision agent retries
+with back-off, as with a real camera. The world may also mark the camera as unplugged
+(`world["camera_connected"] == False`, settable through the mock's control API), which the
+simulation's fault tests use.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from agent.vision.camera.base import Frame
+from agent.vision.camera.factory import register_source
+from agent.vision.camera.synthetic import NoiseBank, SceneObject, render_scene
+from schemas import frames as F
+from schemas.base import now_ns
+from schemas.config import CellConfig
+from schemas.errors import ArmError, CameraError
+
+log = logging.getLogger(__name__)
+
+
+
+def parse_mock_spec(spec: str) -> tuple[str, int]:
+    """`mock:HOST:PORT` or `mock:HOST` (port 30100) -> (host, port)."""
+    rest = spec.removeprefix("mock:")
+    host, _, port = rest.partition(":")
+    if not host:
+        raise CameraError(f"bad source {spec!r}: expected mock:HOST[:PORT]")
+    try:
+        return host, int(port) if port else 30100
+    except ValueError:
+        raise CameraError(f"bad source {spec!r}: port must be an integer") from None
+
+
+def arm_still(world: dict[str, Any], tol_radps: float = 1e-3) -> bool:
+    return max((abs(v) for v in world.get("qd") or [0.0]), default=0.0) < tol_radps
+
+
+def scene_from_world(cfg: CellConfig, world: dict[str, Any]) -> list[SceneObject]:
+    """The parts the camera sees, as SceneObjects (footprint centre, yaw, lift): those on the
+    table, and the one in the gripper while the arm stands still (a calibration target held up to
+    the camera). A part carried by a moving arm is not rendered: the camera does not need it, and
+    re-rendering a moving part every frame would cost the simulation a core."""
+    scene = []
+    still = arm_still(world)
+    for part in world.get("parts", []):
+        loc = part.get("location")
+        if loc != "table" and not (loc == "gripper" and still):
+            continue
+        try:
+            spec = cfg.object(part["label"])
+        except KeyError:
+            log.debug("world part %s has label %r that no [[objects]] entry renders", part.get("part_id"), part.get("label"))
+            continue
+        T_base_part = F.pose_to_T(part["pose"])
+        yaw_rad = math.atan2(T_base_part[1, 0], T_base_part[0, 0])
+        top_z_m = float(T_base_part[2, 3])
+        scene.append(SceneObject(spec=spec, x_m=float(T_base_part[0, 3]), y_m=float(T_base_part[1, 3]),
+                                 yaw_rad=yaw_rad, base_z_m=top_z_m - spec.thickness_m))
+    return scene
+
+
+class MockWorldCamera:
+    """A FrameSource over the mock's world (see module docstring)."""
+
+    def __init__(self, cfg: CellConfig, host: str, port: int = 30100, *, pace: bool = True,
+                 seed: int | None = None) -> None:
+        from robot.mock_ur.control import MockControl
+
+        self.cfg = cfg
+        self.source = f"mock:{host}:{port}"
+        self._control = MockControl(host, port, timeout_s=2.0)
+        self._rng = np.random.default_rng(cfg.synthetic.seed if seed is None else seed)
+        self._pace = pace
+        self._period_s = 1.0 / cfg.synthetic.rate_hz
+        self._next_t = time.monotonic()
+        self._seq = 0
+        self._scene_key: tuple | None = None
+        self._base: np.ndarray | None = None
+        self._truth: Any = None
+        self._noise = NoiseBank(cfg.synthetic.noise_std, self._rng)
+        self._closed = False
+
+    def read(self) -> Frame:
+        if self._closed:
+            raise CameraError(f"{self.source}: closed")
+        if self._pace:
+            delay = self._next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)  # pacing a simulated sensor at its frame rate
+            self._next_t = max(self._next_t, time.monotonic()) + self._period_s
+        try:
+            world = self._control.world()
+        except ArmError as e:
+            raise CameraError(f"{self.source}: world not readable: {e}") from None
+        if world.get("camera_connected") is False:
+            raise CameraError(f"{self.source}: camera unplugged (simulated)")
+        stamp_ns = now_ns()
+        scene = scene_from_world(self.cfg, world)
+        key = tuple((o.spec.name, round(o.x_m, 6), round(o.y_m, 6), round(o.yaw_rad, 6), round(o.base_z_m, 6))
+                    for o in scene)
+        if key != self._scene_key:
+            self._base, self._truth = render_scene(self.cfg, scene, None, self._rng, noise=False)
+            self._scene_key = key
+        img = self._noise.apply(self._base)
+        frame = Frame(image_bgr=img, seq=self._seq, stamp_ns=stamp_ns, source=self.source, truth=self._truth)
+        self._seq += 1
+        return frame
+
+    def close(self) -> None:
+        self._closed = True
+        self._control.close()
+
+    def __enter__(self) -> MockWorldCamera:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_mock_source(arg: str, cfg: CellConfig) -> MockWorldCamera:
+    """The `mock:HOST[:PORT]` frame source (registered with the vision agent's source factory)."""
+    host, port = parse_mock_spec("mock:" + arg)
+    return MockWorldCamera(cfg, host, port, pace=True)
+
+
+register_source("mock", open_mock_source, "mock:HOST[:PORT]")

@@ -1,0 +1,55 @@
+"""ArUco workspace pose: tilted camera, four markers, 60x20 mm bars at random yaw."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.vision.camera.synthetic import random_scene, render_scene
+from agent.vision.evaluate import evaluate_synthetic
+from agent.vision.pipeline import Pipeline
+from schemas.config import parse_config
+from tests.vision._vision_helpers import load_toml, workspace_cfg
+
+
+def test_bar_accuracy_workspace_frame():
+    cfg = workspace_cfg()
+    t = evaluate_synthetic(cfg, 20, "workspace", seed=424242)  # camera pose jittered per scene too
+    assert t["found"] == t["objects"] and t["false"] == 0
+    assert t["position_err_m"]["mean"] <= 0.0010
+    assert t["position_err_m"]["max"] <= 0.0025
+    assert np.degrees(t["orientation_err_rad"]["mean"]) <= 0.3
+    assert np.degrees(t["orientation_err_rad"]["max"]) <= 1.0
+
+
+def test_surface_offset_corrects_parallax():
+    right, wrong = workspace_cfg(), workspace_cfg(surface_offset_m=0.0)
+    rng = np.random.default_rng(99)
+    scene = random_scene(right, rng, 3)
+    img, truth = render_scene(right, scene, rng=rng)
+    for cfg, limit in ((right, 0.001), (wrong, None)):
+        found = Pipeline(cfg).measure(img)
+        errs = [min(np.hypot(m.position_m[0] - o.position_table_m[0], m.position_m[1] - o.position_table_m[1])
+                    for m in found) for o in truth.objects]
+        if limit:
+            assert max(errs) < limit
+        else:
+            assert max(errs) > 0.002  # 10 mm of parallax ignored: millimetres off
+
+
+def test_one_marker_missing_of_five_and_too_few_markers():
+    data = load_toml("workspace.example.toml")
+    data["workspace"]["markers"].append({"id": 4, "x_m": 0.2, "y_m": -0.02})
+    five = parse_config(data, "<test>")
+    rng = np.random.default_rng(12)
+    scene = random_scene(five, rng, 2)
+    data4 = load_toml("workspace.example.toml")  # marker 3 not printed: render with markers 0-2 and 4
+    data4["workspace"]["markers"] = [m for m in data["workspace"]["markers"] if m["id"] != 3]
+    img, truth = render_scene(parse_config(data4, "<test>"), scene, rng=rng)
+    found = Pipeline(five).measure(img)
+    assert len(found) == 2
+    # with only three of the four configured markers visible there is no workspace pose
+    data3 = load_toml("workspace.example.toml")
+    data3["workspace"]["markers"] = data3["workspace"]["markers"][:3] + [{"id": 7, "x_m": 0.0, "y_m": 0.3}]
+    three = parse_config(data3, "<test>")
+    pipe = Pipeline(three)
+    assert pipe.measure(img) == [] and pipe.last_pose is None
