@@ -2,7 +2,7 @@
 
 No I/O here: everything takes models and arrays and returns values, so it is tested without fakes.
 
-Conventions (README "Frames and units"):
+Conventions (docs/wire.md, units and frames):
 - `T_base_camera` / `T_base_workspace` map points of the detection's frame into the UR base frame
   (+z up). The seen face centre is transformed as a point; the part's yaw is transformed as a
   direction (its width axis is rotated, then `atan2` again), never by adding angles.

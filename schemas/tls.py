@@ -2,7 +2,7 @@
 
 A certificate directory made by `deploy/make-certs.sh` holds `ca.pem` and, per identity NAME
 (vision, robot, amr, monitor), `NAME.pem` and `NAME.key` whose CN is `NAME.<cell_id>`; the cell
-router grants each CN only its role's key expressions (README, Deploy). Every agent command calls
+router grants each CN only its role's key expressions (docs/deploy.md). Every agent command calls
 `bus_config` (or `open_bus`) with its `--connect`, `--tls` and `--identity` options.
 """
 

@@ -32,7 +32,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="pickcell: vision-guided pick-and-load for robot cells.")
 schemas_app = typer.Typer(no_args_is_help=True, help="Message schemas.")
 calibrate_app = typer.Typer(no_args_is_help=True, help="Calibration: linear per-axis, camera intrinsics, hand-eye.")
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: print the figures the issues ask for.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: measured figures, each against a baseline from the same run.")
 deploy_app = typer.Typer(no_args_is_help=True, help="Deploy files: router configs with mutual TLS and access control.")
 app.add_typer(schemas_app, name="schemas")
 app.add_typer(deploy_app, name="deploy")
@@ -41,7 +41,7 @@ app.add_typer(bench_app, name="bench")
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="Cell config (TOML).")]
 ConnectOpt = Annotated[list[str] | None, typer.Option("--connect", "-e", help="Zenoh endpoint (repeatable).")]
-# Mutual TLS for agents (README, Deploy): pass both to schemas.tls.bus_config / open_bus.
+# Mutual TLS for agents (docs/deploy.md): pass both to schemas.tls.bus_config / open_bus.
 TlsDirOpt = Annotated[Path | None, typer.Option(
     "--tls", envvar="PICKCELL_TLS_DIR",
     help="Certificate dir from deploy/make-certs.sh: uses DIR/ca.pem, DIR/NAME.pem, DIR/NAME.key.")]

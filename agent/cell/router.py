@@ -1,11 +1,11 @@
 """`pickcell router`: a Zenoh router (eclipse-zenoh in router mode) until SIGINT/SIGTERM, and the
 deploy configs of cell and plant routers (mutual TLS + access control by certificate CN).
 
-Certificate scheme (see deploy/make-certs.sh and the README's Deploy section): every agent holds a
+Certificate scheme (see deploy/make-certs.sh and docs/deploy.md): every agent holds a
 client certificate whose CN is `<role>.<cell_id>` (`vision.cell-1`), the cell router's is
 `router.<cell_id>`, the plant router's `router.<plant_id>`. The access control below grants each
 CN only the key expressions its role needs; everything else is denied. Flows are seen from the
-router: ingress = from that subject, egress = to it (zenoh-notes §3.3).
+router: ingress = from that subject, egress = to it (docs/notes/zenoh.md, access control).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from schemas.keys import ROOT, _chunk
 
 log = logging.getLogger(__name__)
 
-#: The agent identities of a cell and what each may do (README, Deploy).
+#: The agent identities of a cell and what each may do (docs/deploy.md).
 ROLES: dict[str, str] = {
     "vision": "publishes vision/** (detections, preview), serves the vision/latest query",
     "robot": ("publishes robot/** and jobs/**, serves the operator/** actions; reads amr/** and "
@@ -232,7 +232,7 @@ def _router_conf(listen: Sequence[str], connect: Sequence[str], certs_dir: Path,
                       "shared_memory": {"enabled": False}},  # see schemas.bus.zenoh_config_json
         "access_control": acl.conf(),
     }
-    if connect:  # fast reconnect to the plant router after it restarts (zenoh-notes §2)
+    if connect:  # fast reconnect to the plant router after it restarts (docs/notes/zenoh.md, faults and reconnection)
         conf["connect"]["retry"] = {"period_init_ms": 100, "period_max_ms": 2000, "period_increase_factor": 2}
     return conf
 

@@ -5,7 +5,7 @@ Pinhole (seed 000, eq. 1, and eqs. 3-4 as they should read): Z = f·W/w from the
 Y = (v − cy)·Z/fy. Working in undistorted *normalized* coordinates (x = (u − cx)/fx,
 y = (v − cy)/fy) the same relations read Z = W/w_n, X = x·Z, Y = y·Z.
 
-Yaw follows the README: the angle about the frame's +z from its +x axis to the object's width
+Yaw follows docs/wire.md (units and frames): the angle about the frame's +z from its +x axis to the object's width
 direction, counter-clockwise about +z (right-handed: in the camera frame, from +x towards +y).
 A box's yaw is π-periodic and is reported in (−π/2, π/2]; a cylinder has no yaw (0).
 """

@@ -1,6 +1,6 @@
 """The `rtde_control` script's command ids (input_int_register_0) and what the mock knows about
 each: how many double arguments it reads, the API name used in script errors, whether the script
-runs it as a realtime command. Pure tables (../shared/docs/rtde-mock-protocol.md section 9.5).
+runs it as a realtime command. Pure tables (docs/notes/rtde-protocol.md, the control script and its register protocol).
 """
 
 from __future__ import annotations

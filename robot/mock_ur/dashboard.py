@@ -1,5 +1,5 @@
 """Dashboard server commands (port 29999): one line in, one line out, in the controller's formats
-(../shared/docs/rtde-mock-protocol.md section 8)."""
+(docs/notes/rtde-protocol.md, dashboard)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The controller's digital and analog IO and the speed slider: what the RTDE IO recipes set,
-what the world and the operator drive (../shared/docs/rtde-mock-protocol.md section 6.5). Pure
+what the world and the operator drive (docs/notes/rtde-protocol.md, variables). Pure
 state.
 
 Bit numbering as in actual_digital_*_bits: 0-7 standard, 8-15 configurable, 16-17 tool.

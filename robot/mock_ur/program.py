@@ -1,5 +1,5 @@
 """Programs arriving on the mock's script ports: the runtime state and what the mock reads from a
-program's text (../shared/docs/rtde-mock-protocol.md section 9.1). Pure logic.
+program's text (docs/notes/rtde-protocol.md, the control script). Pure logic.
 
 A program is the `rtde_control` script (its register offset and an injected move path are read),
 a custom function (`sendCustomScriptFunction`), or any other text, of which only the

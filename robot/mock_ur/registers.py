@@ -1,6 +1,6 @@
 """The RTDE general-purpose registers (48 int and 48 double each way) as the `rtde_control`
 script uses them: the command register, its arguments, the control state, the results and the
-async progress word (../shared/docs/rtde-mock-protocol.md sections 9.2, 9.7). Pure state; every
+async progress word (docs/notes/rtde-protocol.md, the control script and its register protocol). Pure state; every
 write is mirrored into the RTDE output values.
 """
 

@@ -1,7 +1,7 @@
 """RTDE wire protocol (port 30004) for the mock controller: framing, variable types, recipes.
 
 Pure logic: no sockets. Framing is `uint16 size (incl. the 3-byte header) | uint8 type | payload`,
-big-endian throughout (../shared/docs/rtde-mock-protocol.md section 5).
+big-endian throughout (docs/notes/rtde-protocol.md, RTDE framing).
 """
 
 from __future__ import annotations

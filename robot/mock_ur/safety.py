@@ -2,7 +2,7 @@
 emergency-stop and power transitions, and the control script's watchdog.
 
 Pure state: the controller stops the motion and the program around these transitions
-(../shared/docs/rtde-mock-protocol.md section 12). Enumeration values as UR documents them
+(docs/notes/rtde-protocol.md, status values). Enumeration values as UR documents them
 (section 12.1); the client passes them through unchanged.
 """
 

@@ -1,5 +1,5 @@
 """The emulated `rtde_control` script: its main loop over the register protocol and one handler per
-command id (../shared/docs/rtde-mock-protocol.md sections 9.4-9.7).
+command id (docs/notes/rtde-protocol.md, the control script and its register protocol).
 
 Each control cycle `cycle(now_s)` reads the command register: 0 clears, a realtime command runs
 every cycle while it stays there, a regular command runs once and is answered 2 (done) now or

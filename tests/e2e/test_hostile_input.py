@@ -1,4 +1,4 @@
-"""Hostile input against the running cell, every part real (issue 8, item 2).
+"""Hostile input against the running cell, every part real.
 
 A `pickcell router` child on loopback, a mock UR controller, `pickcell robot` and `pickcell vision
 --source mock:HOST` as child processes (`agent.cell.sim.Simulation` with no deliveries of its own). From
