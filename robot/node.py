@@ -33,8 +33,6 @@ import queue
 import threading
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from robot.arm import Arm, ArmState
 from robot.clock import Clock
 from robot.detections import DetectionSource
@@ -53,7 +51,7 @@ from schemas.bus import Bus, Handle
 from schemas.cell import DeliveryEvent, JobState
 from schemas.config import CellConfig
 from schemas.errors import ArmError
-from schemas.operator import CLEAR_ATTENTION, OperatorReply, OperatorRequest
+from schemas.operator import CLEAR_ATTENTION
 from schemas.vision import DetectionFrame
 
 log = logging.getLogger(__name__)
@@ -121,7 +119,7 @@ class RobotAgent:
             self.bus.subscribe(keys.delivery_key(c), DeliveryEvent, self.intake.offer,
                                max_bytes=lim.delivery_event_bytes),
             self.bus.subscribe_bytes(keys.preview_key(c), self.pictures.offer, max_bytes=lim.preview_bytes),
-            self.bus.queryable(keys.operator_key(c, CLEAR_ATTENTION), self._on_clear_attention,
+            self.bus.queryable(keys.operator_key(c, CLEAR_ATTENTION), self.recovery.on_clear_attention,
                                max_bytes=lim.query_bytes),
         ]
         rc = self.cfg.robot
@@ -196,26 +194,6 @@ class RobotAgent:
         if name in TAKES_DELIVERIES:
             self._set_token(running and not any(n in TAKES_DELIVERIES for n in self.threads_down))
 
-    def _on_clear_attention(self, parameters: str, payload: bytes | None) -> OperatorReply:
-        """`operator/clear-attention`: the operator vouches that the arm is clear; jobs are taken again."""
-        def reply(ok: bool, detail: str) -> OperatorReply:
-            return OperatorReply(cell_id=self.cell_id, stamp_ns=self.clock.wall_ns(), action=CLEAR_ATTENTION, ok=ok,
-                                 detail=detail)
-
-        try:
-            req = OperatorRequest.model_validate_json(payload or b"")
-        except ValidationError as e:
-            first = e.errors()[0] if e.errors() else {"msg": str(e)}
-            return reply(False, f"malformed OperatorRequest: {first['msg']}")
-        if req.cell_id != self.cell_id:
-            return reply(False, f"request for cell {req.cell_id!r}; this is {self.cell_id!r}")
-        try:
-            was = self.recovery.clear(req.identity, req.note)
-        except Exception as e:
-            log.error("cannot clear the journaled attention flag: %s", e)
-            return reply(False, f"the journal refused the change: {e}")
-        return reply(True, f"cleared: {was}" if was else "nothing to clear")
-
     # ------------------------------------------------------------------ worker
 
     def _fresh_state(self) -> ArmState | None:
@@ -232,7 +210,8 @@ class RobotAgent:
 
     def _work(self, stop: threading.Event) -> None:
         if self._interrupted:
-            self._resolve_interrupted()
+            self.runner.resolve_interrupted(self._interrupted)
+            self._interrupted.clear()
         while not stop.is_set():
             self.recovery.between_jobs(self.state.last)
             if self._jobs.empty():
@@ -272,34 +251,6 @@ class RobotAgent:
                 return True
             self._stop.wait(0.01)
         return False
-
-    def _resolve_interrupted(self) -> None:
-        """Jobs the journal says were moving when the agent stopped: failed (or, when the mill says
-        so unambiguously, loaded), the arm retreated at once."""
-        for rec in self._interrupted:
-            self.runner.current_job_id = rec.job_id
-            if self._loaded_unambiguously(rec):
-                self.board.set(rec, JobState.LOADED, reason="recovered after restart: the mill reports the cycle")
-                continue
-            self.recovery.owed = True
-            what = self.recovery.now(self.cfg.robot.reconnect_timeout_s)
-            self.board.set(rec, JobState.FAILED,
-                           reason=f"interrupted: needs attention (agent restarted during {rec.state.value}/{rec.step}; "
-                                  f"{what})")
-        self._interrupted.clear()
-        self.runner.current_job_id = None
-
-    def _loaded_unambiguously(self, rec: JobRecord) -> bool:
-        if rec.state != JobState.LOADING or rec.step != "cycle_start":
-            return False
-        if not self.motion.wait_connected(self.cfg.robot.reconnect_timeout_s):
-            return False
-        try:
-            st = self.arm.state()
-        except ArmError:
-            return False
-        m = self.cfg.mill
-        return st.din(m.busy_input_bit) or st.din(m.cycle_complete_input_bit)
 
     def picture_path(self, job_id: str) -> Path:
         """Where a job's picture is kept: beside the journal, `<journal>.pictures/<job_id>.jpg`."""

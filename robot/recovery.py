@@ -19,6 +19,8 @@ import collections
 import logging
 import threading
 
+from pydantic import ValidationError
+
 from robot.arm import ArmConnectionLost, ArmState, ProtectiveStop
 from robot.journal import Journal
 from robot.motion import JobStopped, Motion, finite, fmt_pose
@@ -26,6 +28,7 @@ from robot.planner import offset_pose_z
 from robot.targets import TargetChecks
 from schemas.config import CellConfig
 from schemas.errors import ArmError
+from schemas.operator import CLEAR_ATTENTION, OperatorReply, OperatorRequest
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +69,26 @@ class Recovery:
         self.counters["attention_cleared"] += 1
         log.warning("operator %s cleared attention (%s)%s", who, was or "none was set", f": {note}" if note else "")
         return was
+
+    def on_clear_attention(self, parameters: str, payload: bytes | None) -> OperatorReply:
+        """`operator/clear-attention`: the operator vouches that the arm is clear; jobs are taken again."""
+        def reply(ok: bool, detail: str) -> OperatorReply:
+            return OperatorReply(cell_id=self.cfg.cell.id, stamp_ns=self.motion.clock.wall_ns(),
+                                 action=CLEAR_ATTENTION, ok=ok, detail=detail)
+
+        try:
+            req = OperatorRequest.model_validate_json(payload or b"")
+        except ValidationError as e:
+            first = e.errors()[0] if e.errors() else {"msg": str(e)}
+            return reply(False, f"malformed OperatorRequest: {first['msg']}")
+        if req.cell_id != self.cfg.cell.id:
+            return reply(False, f"request for cell {req.cell_id!r}; this is {self.cfg.cell.id!r}")
+        try:
+            was = self.clear(req.identity, req.note)
+        except Exception as e:
+            log.error("cannot clear the journaled attention flag: %s", e)
+            return reply(False, f"the journal refused the change: {e}")
+        return reply(True, f"cleared: {was}" if was else "nothing to clear")
 
     # -- control program
 

@@ -246,6 +246,33 @@ class JobRunner:
         self.latency.mark(rec.delivery_id, "checks")
         return Go(got, rd)
 
+    def resolve_interrupted(self, interrupted: list[JobRecord]) -> None:
+        """Jobs the journal says were moving when the agent stopped: failed (or, when the mill says
+        so unambiguously, loaded), the arm retreated at once."""
+        for rec in interrupted:
+            self.current_job_id = rec.job_id
+            if self._loaded_unambiguously(rec):
+                self.board.set(rec, JobState.LOADED, reason="recovered after restart: the mill reports the cycle")
+                continue
+            self.recovery.owed = True
+            what = self.recovery.now(self.cfg.robot.reconnect_timeout_s)
+            self.board.set(rec, JobState.FAILED,
+                           reason=f"interrupted: needs attention (agent restarted during {rec.state.value}/{rec.step}; "
+                                  f"{what})")
+        self.current_job_id = None
+
+    def _loaded_unambiguously(self, rec: JobRecord) -> bool:
+        if rec.state != JobState.LOADING or rec.step != "cycle_start":
+            return False
+        if not self.motion.wait_connected(self.cfg.robot.reconnect_timeout_s):
+            return False
+        try:
+            st = self.motion.arm.state()
+        except ArmError:
+            return False
+        m = self.cfg.mill
+        return st.din(m.busy_input_bit) or st.din(m.cycle_complete_input_bit)
+
     # -- between jobs
 
     def ask_ahead(self) -> None:

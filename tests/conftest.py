@@ -15,6 +15,8 @@ from schemas.procs import free_port, port_open, stop_process  # noqa: F401 - re-
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_CONFIG = REPO / "config" / "cell.example.toml"
+# The example with a fast mock (motion 4x, short mill timings): every end-to-end test but one real-time run.
+FAST_CONFIG = REPO / "tests" / "cell.fast.toml"
 
 
 def pickcell_cmd() -> list[str]:

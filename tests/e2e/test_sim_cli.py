@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.cell.sim import Simulation
-from tests.conftest import REPO, pickcell_cmd
+from tests.conftest import FAST_CONFIG, REPO, pickcell_cmd
 
 pytestmark = pytest.mark.integration
 
@@ -64,7 +64,7 @@ def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
 
     from schemas import frames as F
 
-    doc = tomlkit.parse((REPO / "config" / "cell.example.toml").read_text())
+    doc = tomlkit.parse(FAST_CONFIG.read_text())
     T_true = np.array(doc["synthetic"]["T_table_camera"], float)
     T_err = F.make_T(F.rot_z(math.radians(0.6)) @ F.rot_x(math.radians(0.3)), [0.004, -0.003, 0.002])
     doc["handeye"]["T_base_camera"] = [[float(v) for v in row] for row in T_err @ T_true]
@@ -87,7 +87,8 @@ def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
 
 
 def test_sim_four_cells_through_one_router(tmp_path):
-    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--deliveries", "1", "--cells", "4", "--json",
+    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--config", str(FAST_CONFIG), "--deliveries", "1", "--cells", "4",
+                        "--json",
                         "--base-host", "127.0.0.13", "--workdir", str(tmp_path)],
                        cwd=REPO, capture_output=True, text=True, timeout=500)
     out = json.loads(r.stdout.strip().splitlines()[-1])

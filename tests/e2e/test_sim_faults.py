@@ -18,7 +18,7 @@ import pytest
 
 from agent.cell.sim import Child, Simulation, _cli
 from schemas.cell import JobState
-from tests.conftest import wait_for
+from tests.conftest import FAST_CONFIG, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -28,7 +28,7 @@ def make_sim(tmp_path):
     sims: list[Simulation] = []
 
     def make(host: str) -> Simulation:
-        s = Simulation(None, deliveries=0, seed=11, cells=1, connect=[], workdir=tmp_path, base_host=host,
+        s = Simulation(FAST_CONFIG, deliveries=0, seed=11, cells=1, connect=[], workdir=tmp_path, base_host=host,
                        progress=False)
         sims.append(s)
         s.start()

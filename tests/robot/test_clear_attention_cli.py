@@ -32,7 +32,7 @@ def test_clear_attention_command(tmp_path, router_endpoint):
         bus.subscribe(keys.jobs_wildcard(CELL), JobStatus, statuses.append)
         agent = RobotAgent(cfg, bus, SimArm(cfg), journal)
         with agent:
-            assert agent.cell.attention
+            assert agent.attention
             bus.publish(keys.delivery_key(CELL), DeliveryEvent(cell_id=CELL, stamp_ns=now_ns(), delivery_id="d1"),
                         reliable=True)
             wait_for(lambda: any(s.state.terminal for s in statuses), 10, what="d1 answered")
@@ -42,7 +42,7 @@ def test_clear_attention_command(tmp_path, router_endpoint):
             assert r.returncode == 0, r.stderr
             reply = json.loads(r.stdout.strip().splitlines()[-1])
             assert reply["ok"] and "no safe retreat" in reply["detail"]
-            assert agent.cell.attention is None
+            assert agent.attention is None
         with Journal(cfg.pick.journal_path) as j:
             assert j.flag("attention") is None  # durably cleared
 
