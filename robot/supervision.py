@@ -25,24 +25,10 @@ from schemas import keys
 from schemas.bus import Bus
 from schemas.config import CellConfig
 from schemas.errors import ArmError
+from schemas.procs import Backoff
 from schemas.robot import RobotState
 
 log = logging.getLogger(__name__)
-
-
-class Backoff:
-    """Exponential back-off: `next_s()` doubles from `initial_s` up to `max_s`; `reset()`."""
-
-    def __init__(self, initial_s: float, max_s: float) -> None:
-        self.initial_s, self.max_s = initial_s, max_s
-        self._s = initial_s
-
-    def next_s(self) -> float:
-        s, self._s = self._s, min(2.0 * self._s, self.max_s)
-        return s
-
-    def reset(self) -> None:
-        self._s = self.initial_s
 
 
 class DriverSupervisor:

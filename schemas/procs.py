@@ -1,5 +1,6 @@
-"""Child processes and loopback ports: the small plumbing that every launcher, benchmark,
-simulation and test shares (the mock controller and each agent run as child processes)."""
+"""The small plumbing every launcher, agent, benchmark, simulation and test shares: child
+processes and the command that runs `pickcell`, loopback ports, `wait_until` (the one polling
+wait) and `Backoff` (the one exponential back-off: driver restarts, camera reopening)."""
 
 from __future__ import annotations
 
@@ -62,3 +63,18 @@ def wait_until(cond: Callable[[], object], timeout_s: float, what: str, *, inter
         if time.monotonic() > deadline:
             raise PickcellError(f"timed out after {timeout_s:.0f} s waiting for {what}")
         time.sleep(interval_s)
+
+
+class Backoff:
+    """Exponential back-off: `next_s()` doubles from `initial_s` up to `max_s`; `reset()`."""
+
+    def __init__(self, initial_s: float, max_s: float) -> None:
+        self.initial_s, self.max_s = initial_s, max_s
+        self._s = initial_s
+
+    def next_s(self) -> float:
+        s, self._s = self._s, min(2.0 * self._s, self.max_s)
+        return s
+
+    def reset(self) -> None:
+        self._s = self.initial_s

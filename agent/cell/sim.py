@@ -307,7 +307,7 @@ class Simulation:
 
     # ------------------------------------------------------------------ deliveries
 
-    def _random_pose(self, rng: np.random.Generator) -> list[float]:
+    def random_pose(self, rng: np.random.Generator) -> list[float]:
         s = self.cfg0.sim
         x = float(rng.uniform(s.delivery_zone_min_m[0], s.delivery_zone_max_m[0]))
         y = float(rng.uniform(s.delivery_zone_min_m[1], s.delivery_zone_max_m[1]))
@@ -342,7 +342,7 @@ class Simulation:
         s = self.cfg0.sim
         delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
         part_id = f"part-{delivery_id}"
-        pose = self._random_pose(rng)
+        pose = self.random_pose(rng)
         res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
         cell.results.append(res)
         try:

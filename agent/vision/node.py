@@ -38,6 +38,7 @@ from schemas import keys
 from schemas.bus import Bus, Handle
 from schemas.config import CellConfig, load_config
 from schemas.errors import CameraError, PickcellError
+from schemas.procs import Backoff
 from schemas.vision import DetectionFrame
 
 log = logging.getLogger(__name__)
@@ -176,7 +177,7 @@ class VisionAgent:
         preview_period_s = 1.0 / vcfg.preview_hz if vcfg.preview_hz > 0 else None
         next_due_s = self._clock()
         next_preview_s = next_due_s
-        delay_s = vcfg.camera_retry_initial_s
+        backoff = Backoff(vcfg.camera_retry_initial_s, vcfg.camera_retry_max_s)
         failing = False
         log.info("vision agent %s/%s: publishing on %s, latest on %s, preview on %s",
                  self._cell, self.cfg.camera.id, self.detections_key, self.latest_key, self.preview_key)
@@ -189,11 +190,11 @@ class VisionAgent:
                     self.camera_ok = False
                     if self._opener is not None:
                         self._close_source()
+                    delay_s = backoff.next_s()
                     log.warning("camera %s failed: %s; retrying in %.2f s (camera failures so far: %d)",
                                 self.cfg.camera.id, e, delay_s, self.stats.camera_failures)
                     failing = True
                     stop.wait(delay_s)
-                    delay_s = min(2.0 * delay_s, vcfg.camera_retry_max_s)
                     continue
                 except StopIteration:
                     if vcfg.loop_source and self._opener is not None:
@@ -206,7 +207,7 @@ class VisionAgent:
                     log.warning("camera %s is back after %d failures", self.cfg.camera.id, self.stats.camera_failures)
                     failing = False
                 self.camera_ok = True
-                delay_s = vcfg.camera_retry_initial_s
+                backoff.reset()
                 now_s = self._clock()
                 preview_now = preview_period_s is not None and now_s >= next_preview_s
                 if preview_now:

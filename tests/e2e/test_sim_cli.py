@@ -37,7 +37,7 @@ def test_delivery_poses_reproducible_with_seed():
     a = Simulation(None, deliveries=3, seed=5, cells=2, connect=[])
     b = Simulation(None, deliveries=3, seed=5, cells=2, connect=[])
     c = Simulation(None, deliveries=3, seed=6, cells=2, connect=[])
-    poses = [[s._random_pose(np.random.default_rng([s.seed, i])) for i in range(2)] for s in (a, b, c)]
+    poses = [[s.random_pose(np.random.default_rng([s.seed, i])) for i in range(2)] for s in (a, b, c)]
     assert poses[0] == poses[1] and poses[0] != poses[2]
     zone_lo, zone_hi = a.cfg0.sim.delivery_zone_min_m, a.cfg0.sim.delivery_zone_max_m
     for p in poses[0]:

@@ -16,8 +16,9 @@ import time
 import numpy as np
 import pytest
 
-from agent.cell.sim import Child, Simulation, _cli
+from agent.cell.sim import Child, Simulation
 from schemas.cell import JobState
+from schemas.procs import cli_command
 from tests.conftest import FAST_CONFIG, wait_for
 
 pytestmark = pytest.mark.integration
@@ -77,7 +78,7 @@ def journal_rows(sim: Simulation, delivery_id: str) -> list[tuple]:
 def restart_router(sim: Simulation, outage_s: float) -> None:
     sim.router.stop()
     time.sleep(outage_s)  # the outage itself
-    sim.router = Child("router", [*_cli(), "router", "--listen", sim.endpoints[0]], sim.workdir / "router.log")
+    sim.router = Child("router", [*cli_command(), "router", "--listen", sim.endpoints[0]], sim.workdir / "router.log")
     port = int(sim.endpoints[0].rsplit(":", 1)[1])
 
     def up() -> bool:
@@ -118,7 +119,7 @@ def test_robot_agent_killed_mid_job_does_not_pick_twice(make_sim):
     cell.robot.proc.kill()  # SIGKILL mid-job: no chance to clean up
     cell.robot.proc.wait(10)
     cell.robot.stop()
-    cell.robot = Child(f"robot {cell.cell_id}", [*_cli(), "robot", "--config", str(cell.config_path),
+    cell.robot = Child(f"robot {cell.cell_id}", [*cli_command(), "robot", "--config", str(cell.config_path),
                                                  "--connect", sim.endpoints[0]], cell.config_path.parent / "robot2.log")
     r1 = d1.join()
     assert r1.status == "failed" and "interrupted" in (r1.reason or ""), r1
