@@ -108,6 +108,9 @@ def select_detection(frame: DetectionFrame, label: str | None) -> Detection | No
 def plan_grasp(det: Detection, frame: DetectionFrame, cfg: CellConfig,
                current_tcp_pose: Sequence[float]) -> GraspPlan:
     """Grasp and approach poses for a detection; raises ValueError for an unknown label or frame."""
+    if not all(math.isfinite(float(v)) for v in (*det.position_m, det.yaw_rad)):
+        raise ValueError(f"non-finite detection (position_m {list(det.position_m)}, yaw_rad {det.yaw_rad}): "
+                         "refusing to plan a motion from it")
     try:
         spec = cfg.object(det.label)
     except KeyError:

@@ -125,3 +125,16 @@ def test_unknown_label_and_selection():
     f = DetectionFrame(cell_id="c", stamp_ns=1, camera_id="c", seq=0, frame_id="camera", source="t", detections=(a, b))
     assert planner.select_detection(f, None) is b
     assert planner.select_detection(f, "other") is None
+
+
+@pytest.mark.parametrize("field, value", [("yaw_rad", math.nan), ("position_m", (math.inf, 0.0, 0.69)),
+                                          ("position_m", (0.05, math.nan, 0.69))])
+def test_planner_refuses_a_non_finite_detection_on_its_own(field, value):
+    """Defence in depth: even a Detection that bypassed the message checks (model_construct) never
+    becomes a grasp pose."""
+    cfg = load_config(EXAMPLE_CONFIG)
+    d = det().model_copy(update={field: value})  # model_copy does not validate
+    with pytest.raises(ValueError, match="non-finite"):
+        planner.plan_grasp(d, frame(d), cfg, (0.3, 0, 0.3, math.pi, 0, 0))
+    got = check_pick(frame(d), None, 0, frame(d).stamp_ns, (0.3, 0, 0.3, math.pi, 0, 0), cfg)
+    assert isinstance(got, Refusal) and got.final and "non-finite" in got.reason
