@@ -199,8 +199,23 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
             stop_process(p, 10.0)
         mock.stop()
         logf.close()
+    res = _figures(deliveries, latencies_s, baseline_s, parts_ms, failed)
+    ok = bool(latencies_s) and not failed and percentile(latencies_s, 99) <= TARGET_P99_S
+    if not failed:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)  # kept (with children.log) when a job failed
+    if json_out:
+        print(json.dumps(res))  # noqa: T201
+    else:
+        _print_report(res, ok, len(latencies_s))
+    return 0 if ok else 1
+
+
+def _figures(deliveries: int, latencies_s: list[float], baseline_s: list[float], parts_ms: list[dict[str, float]],
+             failed: list[str]) -> dict:
     ms = 1e3
-    res = {
+    return {
         "deliveries": deliveries, "loaded": len(latencies_s), "failed": failed,
         "first_motion_ms": {"p50": ms * percentile(latencies_s, 50), "p99": ms * percentile(latencies_s, 99),
                             "max": ms * max(latencies_s, default=float("nan"))},
@@ -210,24 +225,18 @@ def run_bench_robot(deliveries: int, config_path: Path | None, *, json_out: bool
         "target_p99_ms": ms * TARGET_P99_S,
         "measured_at": "mock move_start event (controller side) vs publish time, same host monotonic clock",
     }
-    ok = bool(latencies_s) and not failed and percentile(latencies_s, 99) <= TARGET_P99_S
-    if not failed:
-        import shutil
 
-        shutil.rmtree(tmp, ignore_errors=True)  # kept (with children.log) when a job failed
-    if json_out:
-        print(json.dumps(res))  # noqa: T201
-    else:
-        fm, bl = res["first_motion_ms"], res["baseline_zenoh_put_to_callback_ms"]
-        print(f"delivery event -> first motion command ({len(latencies_s)} jobs, settled detection at hand; "  # noqa: T201
-              f"measured at the controller: mock move_start vs publish, same host clock)")
-        print(f"  p50 {fm['p50']:.1f} ms   p99 {fm['p99']:.1f} ms   max {fm['max']:.1f} ms   "  # noqa: T201
-              f"target p99 <= {res['target_p99_ms']:.0f} ms: {'PASS' if ok else 'FAIL'}")
-        print(f"baseline, bare zenoh put -> callback through the same router ({bl['n']} msgs): "  # noqa: T201
-              f"p50 {bl['p50']:.2f} ms   p99 {bl['p99']:.2f} ms")
-        print("the agent's own breakdown (delivery callback -> first move command returned):")  # noqa: T201
-        for part, s in res["breakdown_ms"].items():
-            print(f"  {part:<10} p50 {s['p50']:6.2f} ms   p99 {s['p99']:6.2f} ms")  # noqa: T201
-        for f in failed:
-            print(f"  failed: {f}")  # noqa: T201
-    return 0 if ok else 1
+
+def _print_report(res: dict, ok: bool, jobs: int) -> None:
+    fm, bl = res["first_motion_ms"], res["baseline_zenoh_put_to_callback_ms"]
+    print(f"delivery event -> first motion command ({jobs} jobs, settled detection at hand; "  # noqa: T201
+          f"measured at the controller: mock move_start vs publish, same host clock)")
+    print(f"  p50 {fm['p50']:.1f} ms   p99 {fm['p99']:.1f} ms   max {fm['max']:.1f} ms   "  # noqa: T201
+          f"target p99 <= {res['target_p99_ms']:.0f} ms: {'PASS' if ok else 'FAIL'}")
+    print(f"baseline, bare zenoh put -> callback through the same router ({bl['n']} msgs): "  # noqa: T201
+          f"p50 {bl['p50']:.2f} ms   p99 {bl['p99']:.2f} ms")
+    print("the agent's own breakdown (delivery callback -> first move command returned):")  # noqa: T201
+    for part, s in res["breakdown_ms"].items():
+        print(f"  {part:<10} p50 {s['p50']:6.2f} ms   p99 {s['p99']:6.2f} ms")  # noqa: T201
+    for f in res["failed"]:
+        print(f"  failed: {f}")  # noqa: T201
