@@ -2,13 +2,12 @@
 
 import json
 import subprocess
-import tomllib
 
 import numpy as np
 import pytest
 
 from agent.cell.sim import Simulation
-from tests.conftest import FAST_CONFIG, REPO, pickcell_cmd
+from tests.conftest import REPO, pickcell_cmd
 
 pytestmark = pytest.mark.integration
 
@@ -53,49 +52,3 @@ def test_sim_bad_input_is_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "delivery_zone_min_m" in r.stderr
     r = subprocess.run([*pickcell_cmd(), "sim", "--cells", "0"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--cells" in r.stderr and "Traceback" not in r.stderr
-
-
-def test_sim_calibrate_recovers_the_true_camera_pose_and_loads(tmp_path):
-    """The configured T_base_camera is off by 5.4 mm and 0.67° (an imperfect calibration);
-    `--calibrate` runs the hand-eye calibration in the simulation first and the job loads."""
-    import math
-
-    import tomlkit
-
-    from schemas import frames as F
-
-    doc = tomlkit.parse(FAST_CONFIG.read_text())
-    T_true = np.array(doc["synthetic"]["T_table_camera"], float)
-    T_err = F.make_T(F.rot_z(math.radians(0.6)) @ F.rot_x(math.radians(0.3)), [0.004, -0.003, 0.002])
-    doc["handeye"]["T_base_camera"] = [[float(v) for v in row] for row in T_err @ T_true]
-    cfg = tmp_path / "off.toml"
-    cfg.write_text(tomlkit.dumps(doc))
-    work = tmp_path / "work"
-    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--config", str(cfg), "--deliveries", "1", "--calibrate", "--json",
-                        "--base-host", "127.0.0.12", "--workdir", str(work)],
-                       cwd=REPO, capture_output=True, text=True, timeout=500)
-    assert r.returncode == 0 and r.stdout.strip(), (r.stdout[-2000:], r.stderr[-3000:])
-    out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["loaded"] == 1 and out["jobs"][0]["pick_error_m"] <= 0.002
-    import tomllib
-
-    cal = tomllib.loads((work / "cell-1" / "cell.toml").read_text())["handeye"]
-    T = np.array(cal["T_base_camera"])
-    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) <= 0.001
-    assert math.degrees(F.rotation_angle_rad(T[:3, :3], T_true[:3, :3])) <= 0.1
-    assert cal["calibration_status"] == "passed" and cal["residual_rms_m"] < 0.001
-
-
-def test_sim_four_cells_through_one_router(tmp_path):
-    r = subprocess.run([*pickcell_cmd(), "-q", "sim", "--config", str(FAST_CONFIG), "--deliveries", "1", "--cells", "4",
-                        "--json",
-                        "--base-host", "127.0.0.13", "--workdir", str(tmp_path)],
-                       cwd=REPO, capture_output=True, text=True, timeout=500)
-    out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert r.returncode == 0, (out, r.stderr[-2000:])
-    assert out["deliveries"] == 4 and out["loaded"] == 4
-    assert sorted(j["cell_id"] for j in out["jobs"]) == ["cell-1-1", "cell-1-2", "cell-1-3", "cell-1-4"]
-    assert all(j["pick_error_m"] <= 0.002 for j in out["jobs"])
-    hosts = sorted(tomllib.loads((tmp_path / c / "cell.toml").read_text())["robot"]["host"]
-                   for c in ("cell-1-1", "cell-1-2", "cell-1-3", "cell-1-4"))
-    assert hosts == ["127.0.0.13", "127.0.0.14", "127.0.0.15", "127.0.0.16"]

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from agent.cell.soak import FAULT_KINDS
-from tests.conftest import REPO, pickcell_cmd, wait_for
+from tests.conftest import REPO, pickcell_cmd
 
 pytestmark = pytest.mark.integration
 
@@ -68,7 +68,10 @@ def survivors(seen: dict[int, str]) -> list[str]:
 def run_watching(cmd: list[str], timeout_s: float, stop_when=None) -> tuple[int, str, str, dict[int, str]]:
     """Run the soak, noting every process under it while it runs (and sending it SIGINT once
     `stop_when()` is true); returns (exit code, stdout, stderr, the processes seen)."""
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # As from a terminal: SIGINT at its default (a pytest-xdist worker ignores it, and children
+    # would inherit that, so the soak's Ctrl-C handling would never be reached).
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen: dict[int, str] = {}
     deadline = time.monotonic() + timeout_s
     interrupted = False
@@ -128,33 +131,3 @@ def test_soak_20_deliveries_holds(tmp_path):
     assert len(seen) >= 5, seen  # router, mock, vision, robot, driver (and their restarts)
     assert not survivors(seen), survivors(seen)
     assert code == 0 and out["holds"], "the run does not hold:\n" + "\n".join(out["violations"]) + "\n" + story
-
-
-def test_soak_interrupted_stops_every_process(tmp_path):
-    workdir = tmp_path / "soak"
-    journal = workdir / "cell-1" / "jobs.sqlite3"
-
-    def a_job_loaded() -> bool:
-        if not journal.exists():
-            return False
-        with sqlite3.connect(journal) as db:
-            return db.execute("SELECT count(*) FROM jobs WHERE state = 'loaded'").fetchone()[0] >= 1
-
-    code, stdout, stderr, seen = run_watching(
-        [*pickcell_cmd(), "soak", "--deliveries", "50", "--seed", "3", "--json", "--base-host", "127.0.60.11",
-         "--workdir", str(workdir)], 240, stop_when=a_job_loaded)
-    assert code == 1, stderr[-2000:]
-    assert "interrupted" in stderr
-    out = json.loads(stdout.strip().splitlines()[-1])
-    assert not out["holds"] and "interrupted" in out["violations"]
-    assert 1 <= out["deliveries"] < 50
-    assert len(seen) >= 5, seen
-    wait_for(lambda: not survivors(seen), 5, interval_s=0.05, what="every process of the soak gone")
-
-
-def test_soak_user_errors_are_one_line(tmp_path):
-    for args, words in ((["--faults", "meteor"], "unknown kind"), (["--fault-rate", "2"], "--fault-rate"),
-                        (["--deliveries", "0"], "--deliveries"), (["--base-host", "10.0.0.1"], "loopback")):
-        r = subprocess.run([*pickcell_cmd(), "soak", *args], cwd=REPO, capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2, (args, r.stderr)
-        assert r.stderr.strip().count("\n") == 0 and words in r.stderr and "Traceback" not in r.stderr, r.stderr

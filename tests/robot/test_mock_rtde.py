@@ -274,7 +274,15 @@ def test_speedJ_moves_and_speedStop_stops(fresh, recv, ctl):
     q0 = recv.getActualQ()
     assert ctl.speedJ([0.2, 0, 0, 0, 0, 0], 1.0, 0.002)
     wait_for(lambda: recv.getActualQ()[0] > q0[0] + 0.02, 3, what="speedJ motion")
-    ctl.speedStop(2.0)
+    ctl.speedStop(2.0)  # decelerates at 2 rad/s^2: about 0.1 s to a stand-still
+    last = [recv.getActualQ()[0]]
+
+    def standing() -> bool:  # two readings 20 ms apart (10 control cycles) agree
+        time.sleep(0.02)
+        q, last[0] = last[0], recv.getActualQ()[0]
+        return q == last[0]
+
+    wait_for(standing, 2, what="a stand-still after speedStop")
     q1 = recv.getActualQ()
     time.sleep(0.1)  # must not drift after the stop (a real wait: nothing to poll for)
     assert recv.getActualQ()[0] == pytest.approx(q1[0], abs=1e-9)
