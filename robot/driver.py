@@ -328,11 +328,14 @@ class UrDriverArm:
         out = self._proc.stdout
 
         def read() -> None:
-            for raw in out:  # type: ignore[union-attr]
-                try:
-                    replies.put(json.loads(raw))
-                except ValueError:
-                    log.debug("driver: non-protocol line %r", raw[:200])
+            try:
+                for raw in out:  # type: ignore[union-attr]
+                    try:
+                        replies.put(json.loads(raw))
+                    except ValueError:
+                        log.debug("driver: non-protocol line %r", raw[:200])
+            except (OSError, ValueError):  # the pipe was closed under us by _kill(): same as EOF
+                pass
             replies.put(None)  # EOF: the child exited or crashed
 
         threading.Thread(target=read, name="driver-reader", daemon=True).start()

@@ -39,6 +39,7 @@ from schemas.errors import ArmError
 log = logging.getLogger(__name__)
 
 REPLAN_TOL = 1e-3  # m and rad: the arm moved since the plan was made if its TCP pose differs more
+ASK_AHEAD_PERIOD_S = 0.5  # between jobs, the controller is asked about the detection at hand at most this often
 
 
 class JobRejected(Exception):
@@ -95,6 +96,7 @@ class JobRunner:
         self.counters, self.clock, self.dry_run = counters, clock, dry_run
         self.current_job_id: str | None = None
         self.step: str | None = None
+        self._next_ask_s = 0.0
 
     # -- one job
 
@@ -278,6 +280,10 @@ class JobRunner:
     def ask_ahead(self) -> None:
         """Ask the controller now about the poses of the detection at hand, so that a delivery of a
         part already seen finds them answered (`TargetChecks`)."""
+        now_s = self.clock.monotonic_s()
+        if now_s < self._next_ask_s:
+            return
+        self._next_ask_s = now_s + ASK_AHEAD_PERIOD_S  # a noisy detection would ask every tick otherwise
         st = self._last_state()
         frame = self.detections.latest()
         if st is None or frame is None or not st.connected or not st.program_running or st.tcp_pose is None:
