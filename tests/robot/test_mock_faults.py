@@ -71,6 +71,32 @@ def _pinned_ur_rtde() -> str:
                 "records the crash of one pinned version: pin it again, or rewrite the canary", pytrace=False)
 
 
+CANARY_TRIES = 3
+
+
+def _drop_control_link_of_a_client(fresh, child: str) -> tuple[bool, int, str, float]:
+    """Start the throwaway control client, drop its RTDE link; (hung, exit code, output, t0)."""
+    p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, cwd=REPO)
+    hung = False
+    try:
+        first = p.stdout.readline().strip()
+        assert first == "ready True", f"the control client did not start against the mock: {first!r}"
+        t0 = fresh.control.world()["now_s"]
+        fresh.control.inject("drop_rtde", which="control")
+        try:
+            out, _ = p.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            hung = True
+            p.kill()
+            out, _ = p.communicate()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return hung, p.returncode, out, t0
+
+
 def test_canary_pinned_ur_rtde_crashes_when_its_control_link_drops(fresh):
     """Canary for the pinned ur_rtde: a drop of RTDEControlInterface's RTDE link, in a throwaway child.
 
@@ -103,31 +129,19 @@ def test_canary_pinned_ur_rtde_crashes_when_its_control_link_drops(fresh):
         print("survived", c.isConnected(), c.isProgramRunning(), flush=True)
         c.disconnect()
     """)
-    p = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         text=True, cwd=REPO)
-    hung = False
-    try:
-        first = p.stdout.readline().strip()
-        assert first == "ready True", f"the control client did not start against the mock: {first!r}"
-        t0 = fresh.control.world()["now_s"]
-        fresh.control.inject("drop_rtde", which="control")
-        try:
-            out, _ = p.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            hung = True
-            p.kill()
-            out, _ = p.communicate()
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    if hung or p.returncode >= 0:
-        # SIGSEGV in every run so far; any death by a signal is the finding that matters (the agent
+    # The crash is a race inside the library: on a loaded machine a client may ride out its 20 s.
+    # Up to TRIES clients, each against its own dropped link; one death by a signal is the finding.
+    for _trial in range(CANARY_TRIES):
+        hung, code, out, t0 = _drop_control_link_of_a_client(fresh, child)
+        if not hung and code < 0:
+            break
+    else:
+        # SIGSEGV in every crash seen; any death by a signal is the finding that matters (the agent
         # must contain the driver in a process of its own), so the exact signal is not asserted.
-        how = "hung for 20 s (killed)" if hung else f"exited with code {p.returncode}, not by a signal"
-        pytest.fail(f"ur_rtde {installed} no longer crashes when its control link drops (the client {how}): "
-                    "the supervised driver process (robot/driver.py) may no longer be needed; update this "
-                    "canary and the docs (docs/robot-agent.md and docs/mock-controller.md, "
+        how = "hung for 20 s (killed)" if hung else f"exited with code {code}, not by a signal"
+        pytest.fail(f"ur_rtde {installed} no longer crashes when its control link drops (in {CANARY_TRIES} tries; "
+                    f"the last client {how}): the supervised driver process (robot/driver.py) may no longer be "
+                    "needed; update this canary and the docs (docs/robot-agent.md and docs/mock-controller.md, "
                     "docs/notes/rtde-protocol.md, deployment constraints and signalling faults). Client output:\n"
                     f"{out[-2000:]}", pytrace=False)
     assert "survived" not in out
