@@ -86,14 +86,19 @@ HsvRange = tuple[int, int, int, int, int, int]
 
 
 class ObjectSpec(Section):
-    """One object to find. `width_m`/`height_m` are the real size of the face the camera sees."""
+    """One object to find. `width_m`/`height_m` are the real size of the face the camera sees.
+
+    `shape = "rod"` is a cylinder lying on its side: `width_m` is its length, `height_m` and
+    `thickness_m` its diameter, and its position is the centre of its top line. `hsv` is needed by
+    the colour detector (`[detector] kind = "hsv"`) only; the learned detector knows its classes.
+    """
 
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")  # the label on the wire
     width_m: float = Field(gt=0)
     height_m: float = Field(gt=0)
-    hsv: tuple[HsvRange, ...] = Field(min_length=1)
+    hsv: tuple[HsvRange, ...] = ()
     z_range_m: tuple[float, float] | None = None
-    shape: Literal["cylinder", "box"] | None = None  # default: cylinder if width == height
+    shape: Literal["cylinder", "box", "rod"] | None = None  # default: cylinder if width == height
     thickness_m: float = Field(default=0.02, gt=0)  # extent below the seen face (side wall, grasp)
     color_bgr: tuple[int, int, int] | None = None  # rendering colour in the synthetic camera
 
@@ -121,7 +126,7 @@ class ObjectSpec(Section):
         return v
 
     @property
-    def resolved_shape(self) -> Literal["cylinder", "box"]:
+    def resolved_shape(self) -> Literal["cylinder", "box", "rod"]:
         if self.shape is not None:
             return self.shape
         return "cylinder" if math.isclose(self.width_m, self.height_m, rel_tol=1e-6) else "box"
@@ -160,7 +165,17 @@ class WorkspaceConfig(Section):
 
 
 class DetectorConfig(Section):
-    """Colour detector tuning (px)."""
+    """Which detector finds the parts, and its tuning.
+
+    `kind = "hsv"` (the default) is the colour detector, tuned by the px fields below; `kind = "learned"`
+    runs the rotated-box network of `model` (an ONNX file, path relative to the config file) on the
+    rectified workspace image, keeping boxes scoring at least `min_score` after rotated NMS at `nms_iou`.
+    """
+
+    kind: Literal["hsv", "learned"] = "hsv"
+    model: str | None = None
+    min_score: float = Field(default=0.5, ge=0, le=1)
+    nms_iou: float = Field(default=0.3, gt=0, le=1)
 
     morph_kernel_px: int = Field(default=3, ge=1)
     erode_iterations: int = Field(default=1, ge=0)
@@ -349,6 +364,12 @@ class GripperConfig(Section):
     close_output_bit: int = Field(default=16, ge=0, le=17)
     held_input_bit: int = Field(default=16, ge=0, le=17)
     close_timeout_s: float = Field(default=2.0, gt=0)
+    # The fingers' geometry, for grasp selection among several parts: the jaws open to `max_opening_m`;
+    # each finger is `finger_width_m` wide (along the closing line's normal) and `finger_depth_m` thick
+    # (along the closing line), and must land clear of every neighbouring part.
+    max_opening_m: float = Field(default=0.085, gt=0)
+    finger_width_m: float = Field(default=0.020, gt=0)
+    finger_depth_m: float = Field(default=0.010, gt=0)
 
 
 class MillConfig(Section):
@@ -481,6 +502,13 @@ class CellConfig(Section):
         for s in self.synthetic.scene:
             if s.name not in names:
                 raise ValueError(f"synthetic.scene: object {s.name!r} is not among objects {names}")
+        if self.detector.kind == "hsv":
+            bare = [o.name for o in self.objects if not o.hsv]
+            if bare:
+                raise ValueError(f"objects {bare}: the colour detector ([detector] kind = \"hsv\") needs at "
+                                 "least one hsv range per object")
+        elif self.detector.model is None:
+            raise ValueError('[detector] kind = "learned" needs model = "<path to the .onnx file>"')
         return self
 
     def object(self, name: str) -> ObjectSpec:

@@ -35,7 +35,8 @@ class Detection(WireModel):
     confidence: float = Field(ge=0.0, le=1.0)
     settled: bool
     pixel_box: PixelBox
-    width_m: float | None = None  # measured width of the seen face (diagnostic)
+    width_m: float | None = None  # measured width of the seen face; the learned detector: the footprint's length
+    height_m: float | None = None  # the learned detector: the footprint's width (across `yaw_rad`, the long axis)
     track_id: int | None = None  # stable id of the temporal filter's track
 
 

@@ -161,7 +161,7 @@ def test_families_and_fields_are_found():
     assert {"DetectionFrame", "DeliveryEvent", "JobStatus", "RobotState", "OperatorRequest", "OperatorReply"} <= names
     by_family = {m.__name__: len(float_paths(m.model_json_schema())) for m in MESSAGE_FAMILIES}
     # position (3) + yaw + confidence + pixel box (5) + width; six-pose grasp + cycle; two poses.
-    assert by_family["DetectionFrame"] == 11 and by_family["JobStatus"] == 7 and by_family["RobotState"] == 12
+    assert by_family["DetectionFrame"] == 12 and by_family["JobStatus"] == 7 and by_family["RobotState"] == 12
     for m in MESSAGE_FAMILIES:  # the generated examples are valid as they stand
         m.model_validate_json(json.dumps(message_example(m)))
 
