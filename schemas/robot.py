@@ -14,7 +14,8 @@ class RobotState(Message):
     acknowledges deliveries is down (deliveries are then not acknowledged: senders keep re-sending);
     `threads_down` names every supervised thread that is not running; `attention` is set when the
     arm needs an operator (no safe retreat was possible) and the agent refuses jobs until an
-    operator clears it (`pickcell/{cell_id}/operator/clear-attention`).
+    operator clears it (`pickcell/{cell_id}/operator/clear-attention`); `paused` is set while an
+    operator has paused intake (the current job finishes, new deliveries wait queued).
     """
 
     connected: bool
@@ -30,3 +31,4 @@ class RobotState(Message):
     threads_down: tuple[str, ...] = ()
     attention: str | None = None
     rejected_payloads: int = 0
+    paused: bool = False  # an operator paused intake: deliveries are acknowledged as queued and wait
