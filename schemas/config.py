@@ -10,9 +10,10 @@ import logging
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import pydantic
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from schemas.errors import ConfigError
@@ -471,6 +472,92 @@ class ZenohConfig(Section):
     tls: TlsConfig | None = None
 
 
+# ----------------------------------------------------------------------------- AMR bridge (VDA 5050)
+
+
+_TOPIC_LEVEL = r"^[^/+#$]+$"  # one MQTT topic level: no '/', no wildcards, no '$'
+
+
+class VdaVehicle(Section):
+    """One vehicle the AMR bridge listens to (its topics' manufacturer and serialNumber levels)."""
+
+    manufacturer: str = Field(min_length=1, pattern=_TOPIC_LEVEL)
+    serial_number: str = Field(min_length=1, pattern=_TOPIC_LEVEL)
+
+
+class AmrConfig(Section):
+    """`pickcell amr-bridge`: VDA 5050 vehicles over MQTT -> acknowledged DeliveryEvents (docs/vda5050.md).
+
+    A `drop` action is at this cell's station when its node's `nodeId` or its `stationName`
+    parameter equals `station`; its `loadType` names the object via `load_types` (VDA loadType ->
+    `[[objects]]` name). `mqtts://` uses `ca_file` (else the system's CAs) and, for client
+    certificates, `cert_file` + `key_file`; relative paths are relative to the config file.
+    """
+
+    protocol: Literal["vda5050"] = "vda5050"
+    mqtt_url: str = "mqtt://127.0.0.1:1883"
+    ca_file: str | None = None
+    cert_file: str | None = None
+    key_file: str | None = None
+    username: str | None = None
+    password_file: str | None = None  # the password is the file's first line
+    interface_name: str = Field(default="uagv", min_length=1, pattern=_TOPIC_LEVEL)
+    major_version: Literal["v2"] = "v2"  # VDA 5050 2.x (2.0.0, 2.1.0)
+    vehicles: Annotated[
+        Annotated[Literal["*"], pydantic.Tag("all")] | Annotated[tuple[VdaVehicle, ...], pydantic.Tag("list")],
+        pydantic.Discriminator(lambda v: "all" if isinstance(v, str) else "list")] = "*"
+    station: str = Field(min_length=1)
+    load_types: dict[str, str] = Field(default_factory=dict)
+    keepalive_s: int = Field(default=15, ge=5, le=600)  # the spec suggests ~15 s for the last will to fire
+    ack_timeout_s: float = Field(default=30.0, gt=0)  # one delivery attempt; the bridge then tries again
+    robot_state_timeout_s: float = Field(default=2.0, gt=0)  # no RobotState for this long: station not ready
+    job_timeout_s: float = Field(default=600.0, gt=0)  # how long a delivery's job is followed to its end
+
+    @field_validator("mqtt_url")
+    @classmethod
+    def _url(cls, v: str) -> str:
+        from urllib.parse import urlsplit
+
+        u = urlsplit(v)
+        if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
+            raise ValueError("mqtt_url must be mqtt://HOST:PORT or mqtts://HOST:PORT")
+        try:
+            u.port  # noqa: B018 - raises for a port that is not a number in 0..65535
+        except ValueError:
+            raise ValueError("mqtt_url has an invalid port") from None
+        if u.path not in ("", "/") or u.query or u.username or u.password:
+            raise ValueError("mqtt_url takes only scheme, host and port (credentials: username, password_file)")
+        return v
+
+    @field_validator("vehicles", mode="before")
+    @classmethod
+    def _vehicles(cls, v: Any) -> Any:
+        if isinstance(v, str) and v != "*":
+            raise ValueError('vehicles must be "*" (every vehicle) or a list of {manufacturer, serial_number}')
+        return v
+
+    @field_validator("load_types")
+    @classmethod
+    def _load_types(cls, v: dict[str, str]) -> dict[str, str]:
+        import re
+
+        for load_type, name in v.items():
+            if not re.fullmatch(r"[A-Za-z0-9_.\-]{1,64}", name):
+                raise ValueError(f"load_types.{load_type}: {name!r} is not an object name")
+        return v
+
+    @model_validator(mode="after")
+    def _tls(self) -> AmrConfig:
+        tls_files = [k for k in ("ca_file", "cert_file", "key_file") if getattr(self, k)]
+        if tls_files and not self.mqtt_url.startswith("mqtts://"):
+            raise ValueError(f"{tls_files[0]} needs an mqtts:// mqtt_url")
+        if (self.cert_file is None) != (self.key_file is None):
+            raise ValueError("cert_file and key_file go together (the client certificate and its key)")
+        if self.password_file is not None and self.username is None:
+            raise ValueError("password_file needs username")
+        return self
+
+
 # ----------------------------------------------------------------------------- the cell
 
 
@@ -493,6 +580,7 @@ class CellConfig(Section):
     zenoh: ZenohConfig = ZenohConfig()
     limits: LimitsConfig = LimitsConfig()
     sim: SimConfig = SimConfig()
+    amr: AmrConfig | None = None  # the VDA 5050 AMR bridge (`pickcell amr-bridge`)
 
     @model_validator(mode="after")
     def _names(self) -> CellConfig:
@@ -509,6 +597,14 @@ class CellConfig(Section):
                                  "least one hsv range per object")
         elif self.detector.model is None:
             raise ValueError('[detector] kind = "learned" needs model = "<path to the .onnx file>"')
+        return self
+
+    @model_validator(mode="after")
+    def _amr_load_types(self) -> CellConfig:
+        names = [o.name for o in self.objects]
+        for load_type, name in (self.amr.load_types.items() if self.amr else ()):
+            if name not in names:
+                raise ValueError(f"amr.load_types.{load_type}: object {name!r} is not among objects {names}")
         return self
 
     def object(self, name: str) -> ObjectSpec:
