@@ -285,6 +285,20 @@ def deliver(
                                  timeout_s=timeout_s, tls_dir=tls, identity=identity))
 
 
+@app.command("amr-bridge")
+def amr_bridge(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """VDA 5050 AMR bridge ([amr] table): a vehicle's FINISHED drop at the station -> acknowledged delivery;
+    the station's readiness, retained, on {interface}/{version}/pickcell/{cell_id}/station."""
+    from agent.vda5050.bridge import run_amr_bridge
+
+    raise typer.Exit(run_amr_bridge(config, connect=connect or [], tls_dir=tls, identity=identity))
+
+
 @app.command("clear-attention")
 def clear_attention(
     config: ConfigOpt = None,
@@ -313,13 +327,17 @@ def sim(
     workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
     base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
     preview_dir: Annotated[Path | None, typer.Option(help="Save the annotated preview stream here.")] = None,
+    amr: Annotated[str | None, typer.Option(
+        "--amr", help="vda5050: a simulated VDA 5050 vehicle delivers, through `pickcell amr-bridge` over MQTT.")] = None,
+    mqtt: Annotated[str | None, typer.Option(
+        "--mqtt", help="With --amr: the broker, mqtt://HOST:PORT (default: start Mosquitto on a free loopback port).")] = None,
 ) -> None:
     """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
     from agent.cell.sim import run_sim
 
     raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                              json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
-                             preview_dir=preview_dir))
+                             preview_dir=preview_dir, amr=amr, mqtt=mqtt))
 
 
 @app.command()

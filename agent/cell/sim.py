@@ -418,10 +418,22 @@ def table(results: list[JobResult]) -> str:
     return "\n".join(rows)
 
 
+def _simulation_class(amr: str | None, mqtt: str | None) -> Any:
+    """`Simulation`, or with `--amr vda5050` the one whose parts a simulated VDA 5050 vehicle delivers."""
+    if amr is None:
+        if mqtt is not None:
+            raise ConfigError("--mqtt needs --amr vda5050")
+        return Simulation
+    from agent.vda5050.sim import vda5050_simulation
+
+    return vda5050_simulation(amr, mqtt)
+
+
 def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cells: int = 1,
             connect: list[str] | None = None, json_out: bool = False, calibrate: bool = False,
-            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None) -> int:
-    sim = Simulation(config_path, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
+            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None,
+            amr: str | None = None, mqtt: str | None = None) -> int:
+    sim = _simulation_class(amr, mqtt)(config_path, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                      calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir)
     stop_requested = threading.Event()
 

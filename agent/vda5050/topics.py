@@ -49,6 +49,12 @@ def station_topic(interface: str, version: str, cell_id: str) -> str:
                      _level(cell_id, "cell id"), "station"))
 
 
+def station_filter(interface: str, version: str) -> str:
+    """Every cell's station topic (a subscription)."""
+    return "/".join((_level(interface, "interface name"), _level(version, "major version"), STATION_MANUFACTURER,
+                     "+", "station"))
+
+
 @dataclass(frozen=True)
 class ParsedTopic:
     vehicle: VehicleId
