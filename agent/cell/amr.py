@@ -112,6 +112,15 @@ class DeliveryTracker:
                         self._cond.acquire()
                 self._cond.wait(min((deadline_ns - t_ns) / 1e9, 0.5))
 
+    def resend(self, delivery_id: str) -> bool:
+        """Publish that delivery's event again (same id and stamp: the robot agent answers with the
+        job's current status); False when this tracker never sent it."""
+        event = self._events.get(delivery_id)
+        if event is None:
+            return False
+        self._bus.publish(keys.delivery_key(self.cell_id), event, reliable=True)
+        return True
+
     def close(self) -> None:
         self._sub.undeclare()
 

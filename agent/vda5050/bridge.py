@@ -54,6 +54,7 @@ MAX_PAYLOAD_BYTES = 1024 * 1024  # an order of a few hundred nodes is ~100 KB
 MODELS: dict[str, type[Header]] = {"order": Order, "state": State, "connection": Connection}
 HEADER_FIELDS = frozenset(f.alias or n for n, f in Header.model_fields.items())
 ATTEMPT_S = 2.0  # one `deliver` attempt; the worker loops (and can stop) between attempts
+RESEND_S = 3.0  # a job silent this long is asked about again
 
 
 def mqtt_settings(amr: AmrConfig, base_dir: Path | None) -> MqttSettings:
@@ -86,6 +87,7 @@ class AmrBridge:
         self._queue: queue.Queue[DropOutcome] = queue.Queue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._followers: list[threading.Thread] = []
         iface, ver = self.amr.interface_name, self.amr.major_version
         self.station_topic = topics.station_topic(iface, ver, self.cell_id)
         self._filters = topics.vehicle_filters(iface, ver, vehicles)
@@ -127,7 +129,9 @@ class AmrBridge:
             self.link.publish(self.station_topic, gone(self.cell_id, "the AMR bridge stopped").model_dump_json(),
                               qos=1, retain=True, wait_s=2.0)
         self.link.stop()
-        for t in self._threads:
+        with self._lock:
+            threads = self._threads + self._followers
+        for t in threads:
             t.join(timeout=ATTEMPT_S + 5.0)
         for h in self._handles:
             h.undeclare()
@@ -264,16 +268,32 @@ class AmrBridge:
             t = threading.Thread(target=self._follow, args=(o.delivery_id,), name=f"amr-follow-{o.delivery_id}",
                                  daemon=True)
             t.start()
+            with self._lock:
+                self._followers = [f for f in self._followers if f.is_alive()] + [t]
             return
 
     def _follow(self, delivery_id: str) -> None:
-        """Ask again whenever the job's news stops, until it ends (a JobStatus lost in a router restart)."""
+        """Ask again whenever the job's news stops for `RESEND_S`, until it ends (a JobStatus lost in a
+        router restart: the robot agent answers a repeated delivery with the job's current status)."""
         tracker = self.tracker
-        deadline = time.monotonic() + self.amr.job_timeout_s
-        while tracker is not None and not self._stop.is_set() and time.monotonic() < deadline:
-            st = tracker.wait_terminal(delivery_id, timeout_s=4.0, resend_s=3.0)
+        if tracker is None:
+            return
+        t_end = time.monotonic() + self.amr.job_timeout_s
+        heard, quiet_since = -1, time.monotonic()
+        while not self._stop.wait(0.2) and time.monotonic() < t_end:
+            st = tracker.latest.get(delivery_id)
             if st is not None and st.state.terminal:
                 return
+            n = len(tracker.history.get(delivery_id, []))
+            if n != heard:
+                heard, quiet_since = n, time.monotonic()
+            elif time.monotonic() - quiet_since > RESEND_S:
+                log.debug("delivery %s: no news for %.0f s, asking again", delivery_id, RESEND_S)
+                quiet_since = time.monotonic()
+                try:
+                    tracker.resend(delivery_id)
+                except Exception as e:  # the bus reconnecting: the next round asks again
+                    log.debug("delivery %s: resend failed: %s", delivery_id, e)
 
     # ------------------------------------------------------------------ station
 
