@@ -15,10 +15,10 @@ from agent.vda5050.vehicle import make_state
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.config import parse_config
 from tests.conftest import wait_for
-from tests.vda5050.conftest import StandInRobot
 from tests.vda5050.helpers import (
     STATION,
     ScriptedVehicle,
+    StandInRobot,
     StationWatcher,
     action_state,
     drop,

@@ -8,7 +8,7 @@ import subprocess
 import pytest
 
 from tests.conftest import FAST_CONFIG, REPO, pickcell_cmd
-from tests.vda5050.conftest import needs_mosquitto
+from tests.vda5050.helpers import needs_mosquitto
 
 pytestmark = pytest.mark.integration
 

@@ -10,7 +10,6 @@ from agent.vda5050.mqtt import MqttLink, MqttSettings
 from schemas.config import parse_config
 from schemas.errors import ConfigError
 from tests.conftest import wait_for
-from tests.vda5050.conftest import needs_mosquitto
 from tests.vda5050.helpers import (
     STATION,
     ScriptedVehicle,
@@ -19,6 +18,7 @@ from tests.vda5050.helpers import (
     drop,
     drop_order,
     make_tls_files,
+    needs_mosquitto,
 )
 
 pytestmark = [pytest.mark.integration, needs_mosquitto]
@@ -37,7 +37,7 @@ def tls_broker(tmp_path_factory):
 
 def test_bridge_over_mutual_tls(tls_broker, zenoh_router, tmp_path):
     from schemas.bus import ZenohBus, zenoh_config_json
-    from tests.vda5050.conftest import StandInRobot
+    from tests.vda5050.helpers import StandInRobot
 
     broker, files = tls_broker
     # the config names the files relative to itself, as a deployed config would
