@@ -512,6 +512,9 @@ class AmrConfig(Section):
     ack_timeout_s: float = Field(default=30.0, gt=0)  # one delivery attempt; the bridge then tries again
     robot_state_timeout_s: float = Field(default=2.0, gt=0)  # no RobotState for this long: station not ready
     job_timeout_s: float = Field(default=600.0, gt=0)  # how long a delivery's job is followed to its end
+    # The orders seen, kept on disk so that a restarted bridge still knows a drop sent before (VDA orders
+    # are not retained by the broker); None: memory only. Relative paths: as [pick] journal_path.
+    orders_path: str | None = None
 
     @field_validator("mqtt_url")
     @classmethod

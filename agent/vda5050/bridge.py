@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import queue
 import signal
 import threading
@@ -79,7 +80,8 @@ class AmrBridge:
         vehicles = None if self.amr.vehicles == "*" else tuple(
             topics.VehicleId(v.manufacturer, v.serial_number) for v in self.amr.vehicles)
         self._vehicles = vehicles
-        self.book = OrderBook()
+        self._orders_path = Path(self.amr.orders_path) if self.amr.orders_path else None
+        self.book = self._load_orders()
         self.watcher = DropWatcher(self.book, self.amr.station, self.amr.load_types)
         self.readiness = StationReadiness(self.cell_id, self.amr.robot_state_timeout_s, self.amr.job_timeout_s)
         self._lock = threading.RLock()  # book, watcher, readiness, counts
@@ -100,6 +102,36 @@ class AmrBridge:
         self.station = StationPublisher(self._publish_retained, self.station_topic)
         self.tracker: DeliveryTracker | None = None
         self._handles: list[Any] = []
+
+    def _load_orders(self) -> OrderBook:
+        p = self._orders_path
+        if p is None or not p.exists():
+            return OrderBook()
+        try:
+            book = OrderBook.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self.counts["orders.unreadable_file"] += 1
+            log.error("cannot read the saved orders %s (%s): starting with none; a drop of an order sent "
+                      "before will be counted as drops.unknown_order", p, str(e)[:200])
+            return OrderBook()
+        log.info("orders read back from %s: %s", p, book.current_orders())
+        return book
+
+    def _save_orders(self) -> None:
+        """Write the book atomically (a crash mid-write leaves the previous file)."""
+        p = self._orders_path
+        if p is None:
+            return
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            tmp = p.with_name(p.name + ".tmp")
+            with self._lock:
+                text = self.book.dumps()
+            tmp.write_text(text, encoding="utf-8")
+            os.replace(tmp, p)
+        except OSError as e:
+            self.counts["orders.unsaved"] += 1
+            log.error("cannot save the orders to %s: %s (a bridge restart would forget them)", p, e)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -212,6 +244,7 @@ class AmrBridge:
         if res.outcome is OrderOutcome.STALE:
             log.warning("vehicle %s: order %s ignored: %s", vehicle, order.order_id, res.warning)
         elif res.outcome is not OrderOutcome.RESENT:
+            self._save_orders()
             drops = [a.action_id for n in order.nodes for a in n.actions if a.action_type == "drop"]
             log.info("vehicle %s: order %s update %d (%s), drops %s%s", vehicle, order.order_id,
                      order.order_update_id, res.outcome.value, drops or "none",

@@ -98,7 +98,7 @@ class MqttLink:
         self.settings, self.client_id = settings, client_id
         self._subscriptions = list(subscriptions)
         self._on_message, self._on_connect = on_message, on_connect
-        self.connected = threading.Event()
+        self.connected = threading.Event()  # connected, and the subscriptions acknowledged
         self.connects = 0  # successful connects so far (1 + reconnects)
         self._refusals_logged: set[str] = set()
         c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=client_id, clean_session=True,
@@ -113,6 +113,8 @@ class MqttLink:
             c.will_set(will.topic, will.payload, qos=will.qos, retain=will.retain)
         c.on_connect = self._connected
         c.on_disconnect = self._disconnected
+        c.on_subscribe = self._subscribed
+        self._sub_mid: int | None = None
         c.on_message = self._message
         self._client = c
         self._started = False
@@ -130,14 +132,28 @@ class MqttLink:
         self.connects += 1
         log.info("MQTT %s connected to %s%s", self.client_id, self.settings.url,
                  "" if self.connects == 1 else f" (reconnect {self.connects - 1})")
-        for topic, qos in self._subscriptions:
-            self._client.subscribe(topic, qos)
+        if self._subscriptions:
+            # `connected` waits for the SUBACK: a message published before it would not reach us
+            _rc, self._sub_mid = self._client.subscribe(list(self._subscriptions))
+        else:
+            self._ready()
+
+    def _ready(self) -> None:
         self.connected.set()
         if self._on_connect is not None:
             try:
                 self._on_connect()
             except Exception:  # never let a callback kill paho's thread
                 log.exception("MQTT on_connect handler failed")
+
+    def _subscribed(self, _client: object, _userdata: object, mid: int, reason_codes: object,
+                    _properties: object) -> None:
+        if mid != self._sub_mid:
+            return
+        refused = [str(rc) for rc in (reason_codes or []) if getattr(rc, "is_failure", False)]  # type: ignore[attr-defined]
+        if refused:
+            log.error("MQTT broker %s refused subscriptions of %s: %s", self.settings.url, self.client_id, refused)
+        self._ready()
 
     def _disconnected(self, _client: object, _userdata: object, _flags: object, reason_code: object,
                       _properties: object) -> None:

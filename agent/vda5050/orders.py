@@ -14,6 +14,7 @@ a late state of the previous order still finds its actions.
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -113,6 +114,40 @@ class OrderBook:
         current.reindex()
         return OrderResult(OrderOutcome.UPDATED, order.order_id, order.order_update_id, warning)
 
+    # ------------------------------------------------------------------ persistence
+
+    def dumps(self) -> str:
+        """The book as JSON (what `loads` reads back): each vehicle's kept orders, oldest first."""
+        out = []
+        for v, book in self._orders.items():
+            for rec in book.values():
+                out.append({"manufacturer": v.manufacturer, "serial_number": v.serial_number,
+                            "order_id": rec.order_id, "order_update_id": rec.order_update_id,
+                            "nodes": [json.loads(n.to_json()) for n in rec.nodes.values()],
+                            "edges": [json.loads(e.to_json()) for e in rec.edges.values()]})
+        return json.dumps({"version": 1, "orders": out})
+
+    @classmethod
+    def loads(cls, text: str, keep_orders: int = 8) -> OrderBook:
+        """Raises ValueError (or pydantic's ValidationError, a ValueError) for text that is not a dumped book."""
+        data = json.loads(text)
+        if not isinstance(data, dict) or data.get("version") != 1 or not isinstance(data.get("orders"), list):
+            raise ValueError("not an order book (version 1)")
+        book = cls(keep_orders)
+        for o in data["orders"]:
+            v = VehicleId(str(o["manufacturer"]), str(o["serial_number"]))
+            rec = _Record(str(o["order_id"]), int(o["order_update_id"]))
+            rec.nodes = {n.sequence_id: n for n in (Node.model_validate(x) for x in o["nodes"])}
+            rec.edges = {e.sequence_id: e for e in (Edge.model_validate(x) for x in o["edges"])}
+            rec.reindex()
+            vb = book._orders.setdefault(v, OrderedDict())
+            vb[rec.order_id] = rec
+            while len(vb) > keep_orders:
+                vb.popitem(last=False)
+        return book
+
+    # ------------------------------------------------------------------ queries
+
     def action(self, vehicle: VehicleId, order_id: str, action_id: str) -> PlacedAction | None:
         """The action `action_id` of order `order_id` of `vehicle`, with its node or edge; None if unknown."""
         rec = self._orders.get(vehicle, {}).get(order_id)
@@ -120,6 +155,10 @@ class OrderBook:
 
     def knows(self, vehicle: VehicleId, order_id: str) -> bool:
         return order_id in self._orders.get(vehicle, {})
+
+    def current_orders(self) -> dict[str, tuple[str, int]]:
+        """{"manufacturer/serial": (orderId, orderUpdateId)} of every vehicle's newest order."""
+        return {str(v): c for v in self._orders if (c := self.current(v)) is not None}
 
     def current(self, vehicle: VehicleId) -> tuple[str, int] | None:
         """(orderId, orderUpdateId) of the vehicle's newest order, or None."""

@@ -135,6 +135,7 @@ class VdaSimulation(Simulation):
             "station": station_of(cell.cell_id),
             "vehicles": [{"manufacturer": MANUFACTURER, "serial_number": f"amr-{cell.cell_id}"}],
             "load_types": {f"{LOAD_TYPE_PREFIX}{o.name}": o.name for o in cell.cfg.objects},
+            "orders_path": str(cell.config_path.parent / "amr-orders.json"),
         }
         return tomlkit.dumps(data)
 

@@ -144,3 +144,33 @@ def test_a_clean_stop_says_stopped(broker, bridge_bus):
         assert not late.last.ready and late.last.reason == "the AMR bridge stopped"
     finally:
         late.stop()
+
+
+def test_a_restarted_bridge_still_knows_the_orders_it_saved(broker, zbus, bridge_bus, tmp_path):
+    """VDA orders are not retained: a bridge restarted between the order and the FINISHED drop knows the
+    order only from its `orders_path` file (without one the drop is counted as an unknown order)."""
+    robot = StandInRobot(zbus, "cell-4")
+    v = ScriptedVehicle(MqttSettings.from_url(broker.url), serial="0004")
+    path = tmp_path / "orders.json"
+    try:
+        first = AmrBridge(cell_config("cell-4", broker.url, orders_path=str(path)), bridge_bus)
+        first.start()
+        assert first.link.wait_connected(10)
+        v.send_order(drop_order("o1", drop("d1"), serial="0004"))
+        wait_for(lambda: first.counts["orders.new"] == 1 and path.exists(), 10, what="the order saved")
+        first.stop()
+        second = AmrBridge(cell_config("cell-4", broker.url, orders_path=str(path)), bridge_bus)
+        second.start()
+        try:
+            assert second.link.wait_connected(10)
+            v.send_state("o1", action_state("d1", "FINISHED"))
+            wait_for(lambda: robot.delivery_ids() == {"Acme-0004-o1-d1"}, 15, what="the delivery after the restart")
+            assert second.counts["drops.deliver"] == 1 and second.counts["orders.new"] == 0
+        finally:
+            second.stop()
+        path.write_text("{garbage")
+        third = AmrBridge(cell_config("cell-4", broker.url, orders_path=str(path)), bridge_bus)
+        assert third.counts["orders.unreadable_file"] == 1 and third.book.current_orders() == {}
+    finally:
+        v.stop()
+        robot.close()

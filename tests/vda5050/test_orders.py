@@ -76,3 +76,19 @@ def test_drops_on_edges_are_found():
     book.apply(V, o)
     placed = book.action(V, "o1", "on-edge")
     assert placed.edge_id == "ab" and placed.node_id is None
+
+
+def test_the_book_survives_a_restart_through_its_file():
+    book = OrderBook()
+    book.apply(V, order("o1", [("a", 0, True, ()), ("b", 2, True, (drop("keep"),)), ("c", 4, False, ())]))
+    book.apply(V, order("o1", [("b", 2, True, (drop("changed"),)), ("d", 4, True, (drop("new"),))], update=1))
+    again = OrderBook.loads(book.dumps())
+    assert again.current(V) == ("o1", 1)
+    assert again.action(V, "o1", "keep").node_id == "b" and again.action(V, "o1", "new").node_id == "d"
+    assert again.action(V, "o1", "changed") is None
+    # and it keeps merging as before
+    again.apply(V, order("o1", [("d", 4, True, ()), ("e", 6, True, (drop("later"),))], update=2))
+    assert again.action(V, "o1", "later").node_id == "e"
+    for bad in ("[]", '{"version": 2, "orders": []}', '{"version": 1, "orders": [{"manufacturer": "x"}]}'):
+        with pytest.raises((ValueError, KeyError)):
+            OrderBook.loads(bad)
