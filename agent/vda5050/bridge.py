@@ -295,6 +295,10 @@ class AmrBridge:
                     log.warning("delivery %s not acknowledged after %.0f s: is `pickcell robot` running for %s? "
                                 "still trying", o.delivery_id, self.amr.ack_timeout_s, self.cell_id)
                 continue
+            except Exception as e:  # the bus failing under us: never drop the delivery, try again
+                log.warning("delivery %s: %s: %s; trying again", o.delivery_id, type(e).__name__, e)
+                self._stop.wait(ATTEMPT_S)
+                continue
             with self._lock:
                 self.counts["deliveries.acknowledged"] += 1
             log.info("delivery %s acknowledged: %s", o.delivery_id, st.state.value)

@@ -114,6 +114,8 @@ class MqttLink:
         c.on_connect = self._connected
         c.on_disconnect = self._disconnected
         c.on_subscribe = self._subscribed
+        c.on_connect_fail = self._connect_failed
+        self._fails = 0
         self._sub_mid: int | None = None
         c.on_message = self._message
         self._client = c
@@ -130,6 +132,7 @@ class MqttLink:
             log.log(level, "MQTT broker %s refused %s: %s", self.settings.url, self.client_id, why)
             return
         self.connects += 1
+        self._fails = 0
         log.info("MQTT %s connected to %s%s", self.client_id, self.settings.url,
                  "" if self.connects == 1 else f" (reconnect {self.connects - 1})")
         if self._subscriptions:
@@ -145,6 +148,12 @@ class MqttLink:
                 self._on_connect()
             except Exception:  # never let a callback kill paho's thread
                 log.exception("MQTT on_connect handler failed")
+
+    def _connect_failed(self, _client: object, _userdata: object) -> None:
+        self._fails += 1
+        level = logging.WARNING if self._fails in (1, 10) or self._fails % 100 == 0 else logging.DEBUG
+        log.log(level, "MQTT %s cannot reach the broker %s (attempt %d): retrying", self.client_id,
+                self.settings.url, self._fails)
 
     def _subscribed(self, _client: object, _userdata: object, mid: int, reason_codes: object,
                     _properties: object) -> None:
