@@ -10,10 +10,12 @@ from pydantic import BaseModel
 from schemas.cell import DeliveryEvent, JobStatus
 from schemas.operator import OperatorReply, OperatorRequest
 from schemas.robot import RobotState
+from schemas.vda5050 import StationStatus
 from schemas.vision import DetectionFrame
 
 MESSAGES: tuple[type[BaseModel], ...] = (DetectionFrame, DeliveryEvent, JobStatus, RobotState, OperatorRequest,
                                          OperatorReply)
+MESSAGES += (StationStatus,)  # the AMR bridge's station topic (MQTT, pickcell's own: docs/vda5050.md)
 
 
 def export_schemas(directory: Path) -> list[Path]:

@@ -97,3 +97,13 @@ def test_station_message_fields():
                        last_job_state=None, stamp=utc_timestamp())
     assert {"ready", "paused", "zone_clear", "current_job", "last_delivery_id", "last_job_state",
             "stamp"} <= set(json.loads(st.model_dump_json()))
+
+
+def test_the_station_message_schema_is_exported(tmp_path):
+    from schemas.export import export_schemas
+
+    files = {p.name for p in export_schemas(tmp_path)}
+    assert "StationStatus.schema.json" in files
+    schema = json.loads((tmp_path / "StationStatus.schema.json").read_text())
+    assert {"ready", "paused", "zone_clear", "current_job", "last_delivery_id", "last_job_state",
+            "stamp"} <= set(schema["required"])
