@@ -38,6 +38,8 @@ from schemas.procs import cli_command
 from schemas.vda5050 import (
     Action,
     ActionParameter,
+    ActionState,
+    ActionStatus,
     BlockingType,
     Edge,
     Node,
@@ -217,6 +219,17 @@ class VdaSimulation(Simulation):
             while vehicle.state().order_id != order.order_id and time.monotonic() < deadline_try:
                 time.sleep(0.02)
 
+    def _wait_drop(self, vehicle: SimVehicle, action_id: str, timeout_s: float) -> ActionState:
+        """The drop's final action state, as the vehicle reports it."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            ast = next((a for a in vehicle.state().action_states if a.action_id == action_id), None)
+            if ast is not None and ast.action_status.final:
+                return ast
+            if time.monotonic() > deadline:
+                raise PickcellError(f"vehicle {vehicle.vehicle}: drop {action_id} not done within {timeout_s:.0f} s")
+            time.sleep(0.05)
+
     def _on_drop(self, action: Action, node: Node) -> str | None:
         """The vehicle puts the part down: it appears in the cell's world (the mock's control API)."""
         entry = self._drops.get((node.node_id, action.action_id))
@@ -245,6 +258,9 @@ class VdaSimulation(Simulation):
             self._drops[(station_of(cell.cell_id), action_id)] = (cell, part_id, pose)
             t_order = time.monotonic()
             self._send_order(cell, self.order_for(cell, k, action_id, part_id), 30.0)
+            drop = self._wait_drop(vehicle, action_id, 60.0)
+            if drop.action_status is not ActionStatus.FINISHED:
+                raise PickcellError(f"the vehicle's drop {action_id} failed: {drop.result_description}")
             st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
             res.cycle_s = time.monotonic() - t_order
             if st is None or not st.state.terminal:

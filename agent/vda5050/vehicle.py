@@ -178,11 +178,13 @@ class SimVehicle:
 
     # ------------------------------------------------------------------ state
 
-    def state(self) -> State:
+    def state(self, header_id: int | None = None) -> State:
+        """The vehicle's state now (with `header_id`, or the last one sent: looking sends nothing)."""
         with self._lock:
             order = self._order
             return make_state(
-                self._next_header("state"), self.vehicle.manufacturer, self.vehicle.serial_number,
+                self._header_ids.get("state", 0) if header_id is None else header_id,
+                self.vehicle.manufacturer, self.vehicle.serial_number,
                 order_id=order.order_id if order else "", order_update_id=order.order_update_id if order else 0,
                 last_node_id=self._last_node[0], last_node_sequence_id=self._last_node[1],
                 action_states=tuple(self._action_states.values()),
@@ -191,7 +193,9 @@ class SimVehicle:
                 edge_states=tuple(self._edge_states), driving=self._driving, version=self.version)
 
     def publish_state(self) -> bool:
-        ok = self.link.publish(self._topic("state"), self.state().to_json(), qos=0)
+        with self._lock:  # one header id per message sent, in order
+            text = self.state(self._next_header("state")).to_json()
+            ok = self.link.publish(self._topic("state"), text, qos=0)
         if ok:
             self.states_sent += 1
         return ok
