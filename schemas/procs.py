@@ -78,3 +78,37 @@ class Backoff:
 
     def reset(self) -> None:
         self._s = self.initial_s
+
+
+class StopWatchdog:
+    """A last resort for a stop that hangs (an in-process Zenoh close that never returns, say): if
+    the `with` block has not ended `after_s` seconds after it began, `kill()` is called from a
+    timer thread (it must only signal processes), the reason is logged, and this process exits 1.
+    Without it, a hung stop leaves a simulation's routers, agents and mocks running as orphans."""
+
+    def __init__(self, kill: Callable[[], None], after_s: float, what: str) -> None:
+        import threading
+
+        self._kill, self._what = kill, what
+        self._timer = threading.Timer(after_s, self._fire)
+        self._timer.daemon = True
+        self.after_s = after_s
+
+    def _fire(self) -> None:
+        import logging
+        import os
+
+        logging.getLogger(__name__).error("%s did not end within %.0f s: killing every child process",
+                                          self._what, self.after_s)
+        try:
+            self._kill()
+        finally:
+            print(f"pickcell: {self._what} hung; every child process was killed", file=sys.stderr, flush=True)
+            os._exit(1)
+
+    def __enter__(self) -> StopWatchdog:
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._timer.cancel()

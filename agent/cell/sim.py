@@ -41,12 +41,13 @@ from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import JobState, JobStatus
 from schemas.config import CellConfig, parse_config, read_config_text
 from schemas.errors import ConfigError, PickcellError
-from schemas.procs import cli_command, free_port, port_open, stop_process
+from schemas.procs import StopWatchdog, cli_command, free_port, port_open, stop_process
 from schemas.resources import example_config
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CONFIG = example_config()
+STOP_WATCHDOG_S = 60.0  # a stop that takes longer has hung: every child is killed (schemas.procs.StopWatchdog)
 
 
 @dataclass
@@ -283,6 +284,19 @@ class Simulation:
         last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
         print(f"{cell.cell_id}: hand-eye calibration: {last}", file=sys.stderr, flush=True)
 
+    def kill_children(self) -> None:
+        """SIGKILL every process this simulation started (the StopWatchdog's last resort): signals
+        only, no Zenoh and no locks, so it works whatever a hung stop holds."""
+        procs = [self.router.proc if self.router is not None else None]
+        for cell in self.cells:
+            procs += [cell.robot.proc if cell.robot is not None else None,
+                      cell.vision.proc if cell.vision is not None else None,
+                      getattr(cell.mock, "proc", None)]
+        for p in procs:
+            if p is not None and p.poll() is None:
+                with contextlib.suppress(OSError):
+                    p.send_signal(signal.SIGKILL)
+
     def stop(self) -> None:
         # Robot agents first: their RTDE control clients must disconnect before the mocks go
         # (a 1.6.5 control client whose link dies may crash in its reconnect loop).
@@ -437,7 +451,8 @@ def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cel
         print("pickcell sim: interrupted, stopping the cell", file=sys.stderr)
         results = [r for c in sim.cells for r in c.results]
     finally:
-        sim.stop()
+        with StopWatchdog(sim.kill_children, STOP_WATCHDOG_S, "stopping the simulation"):
+            sim.stop()
         for s, h in old.items():
             signal.signal(s, h)
     out = summary(results, deliveries * cells)

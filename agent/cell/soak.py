@@ -82,13 +82,14 @@ from typing import Any
 import numpy as np
 import tomlkit
 
-from agent.cell.sim import DEFAULT_CONFIG, Cell, JobResult, Simulation
+from agent.cell.sim import DEFAULT_CONFIG, STOP_WATCHDOG_S, Cell, JobResult, Simulation
 from schemas import keys
 from schemas.base import now_ns
 from schemas.cell import JobState
 from schemas.config import read_config_text
 from schemas.errors import ConfigError, PickcellError
 from schemas.operator import CLEAR_ATTENTION, OperatorReply, OperatorRequest
+from schemas.procs import StopWatchdog
 from schemas.robot import RobotState
 
 log = logging.getLogger(__name__)
@@ -1006,7 +1007,8 @@ def run_soak(config_path: Path | None, *, deliveries: int = 20, seed: int = 0, c
         old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
-            soak.stop()
+            with StopWatchdog(soak.sim.kill_children, STOP_WATCHDOG_S, "stopping the soak"):
+                soak.stop()
         finally:
             signal.signal(signal.SIGTERM, old)
             signal.signal(signal.SIGINT, old_int)
