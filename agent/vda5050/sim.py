@@ -12,9 +12,11 @@ bridge sees the FINISHED drop in the vehicle's state and delivers it; the robot 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -155,6 +157,15 @@ class VdaSimulation(Simulation):
         super().stop()
         if self.broker is not None:
             self.broker.stop()
+
+    def kill_children(self) -> None:
+        """The StopWatchdog's last resort: SIGKILL the bridges and the broker too (signals only)."""
+        super().kill_children()
+        procs = [b.proc for b in self.bridges.values()] + ([self.broker.proc] if self.broker is not None else [])
+        for p in procs:
+            if p is not None and p.poll() is None:
+                with contextlib.suppress(OSError):
+                    p.send_signal(signal.SIGKILL)
 
     def _check_alive(self, cell: Cell) -> None:
         super()._check_alive(cell)

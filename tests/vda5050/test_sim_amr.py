@@ -48,3 +48,24 @@ def test_amr_bridge_without_amr_table_is_one_line(tmp_path):
     r = subprocess.run([*pickcell_cmd(), "amr-bridge", "--config", str(cfg)], cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "has no [amr] table" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+@needs_mosquitto
+def test_the_stop_watchdog_kills_the_bridges_and_the_broker_too(tmp_path):
+    import sys
+
+    from agent.vda5050.broker import Mosquitto
+    from agent.vda5050.sim import BridgeChild, VdaSimulation
+    from tests.conftest import wait_for
+
+    sim = VdaSimulation(None, deliveries=0, seed=0, cells=1, connect=[], workdir=tmp_path)
+    sim.broker = Mosquitto(tmp_path / "mosquitto")
+    sim.broker.start()
+    sim.bridges["cell-1"] = BridgeChild("amr-bridge cell-1", [sys.executable, "-c", "import time; time.sleep(60)"],
+                                        tmp_path / "b.log", tmp_path / "b.out")
+    try:
+        sim.kill_children()
+        wait_for(lambda: not sim.broker.alive() and not sim.bridges["cell-1"].alive(), 10, what="children killed")
+    finally:
+        sim.bridges["cell-1"].stop()
+        sim.broker.stop()
