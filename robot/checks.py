@@ -65,6 +65,11 @@ def check_pick(frame: DetectionFrame | None, label: str | None, min_stamp_ns: in
     return Pick(frame, det, plan)
 
 
+def timed_out(last: Refusal, cfg: CellConfig) -> Refusal:
+    """The answer once `[pick] detection_timeout_s` is over: the last refusal, final."""
+    return Refusal(f"{last.reason} within detection_timeout_s {cfg.pick.detection_timeout_s:.1f}", True)
+
+
 def plan_problem(plan: GraspPlan, cfg: CellConfig) -> str | None:
     """What is wrong with the poses of a plan (non-finite, outside the pick zone), or None."""
     pick = cfg.pick

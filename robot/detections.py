@@ -16,7 +16,7 @@ import logging
 import threading
 from collections.abc import Callable, Sequence
 
-from robot.checks import Pick, Refusal, check_pick
+from robot.checks import Pick, Refusal, check_pick, timed_out
 from robot.clock import Clock
 from robot.motion import JobStopped
 from schemas import keys
@@ -117,7 +117,7 @@ class DetectionSource:
                 last = check_pick(None, label, min_stamp_ns, self.clock.wall_ns(), (0, 0, 0, 0, 0, 0), self.cfg)
             left = deadline - self.clock.monotonic_s()
             if left <= 0:
-                return Refusal(f"{last.reason} within detection_timeout_s {pick.detection_timeout_s:.1f}", True)
+                return timed_out(last, self.cfg)
             with self._cond:
                 if self._frame is seen:
                     self._cond.wait(min(left, 0.2))

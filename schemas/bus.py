@@ -64,6 +64,11 @@ class Bus(Protocol):
 
     def liveliness_token(self, key: str) -> Handle: ...
 
+    def subscribe_keyed(self, key: str, callback: Callable[[str, bytes], None], *,
+                        max_bytes: int | None = None) -> Handle: ...
+
+    def subscribe_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle: ...
+
     def close(self) -> None: ...
 
 
@@ -299,6 +304,34 @@ class ZenohBus:
     def liveliness_token(self, key: str) -> Handle:
         return _ZHandle(self.session.liveliness().declare_token(key))
 
+    def subscribe_keyed(self, key: str, callback: Callable[[str, bytes], None], *,
+                        max_bytes: int | None = None) -> Handle:
+        """Raw payloads with the key each came on (a wildcard subscription: the recorder)."""
+        def on_sample(sample: Any) -> None:
+            try:
+                size = len(sample.payload)
+                if max_bytes is not None and size > max_bytes:
+                    _reject(key, "bytes", f"payload of {size} bytes is over the limit of {max_bytes}",
+                            self.rejected, self._warned)
+                    return
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:
+                log.exception("subscriber callback for %s failed", key)
+
+        return _ZHandle(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle:
+        """Liveliness tokens under `key`: `callback(token_key, alive)`, the ones alive now first."""
+        z = self._zenoh
+
+        def on_sample(sample: Any) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == z.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback for %s failed", key)
+
+        return _ZHandle(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+
     def close(self) -> None:
         with self._lock:
             pubs, self._publishers = list(self._publishers.values()), {}
@@ -326,6 +359,9 @@ def _key_matches(pattern: str, key: str) -> bool:
         return j < len(k) and (p[i] == k[j] or (p[i] != "**" and fnmatch.fnmatchcase(k[j], p[i]))) and rec(i + 1, j + 1)
 
     return rec(0, 0)
+
+
+key_matches = _key_matches  # the public name (the recorder's and the replayer's --key filters)
 
 
 class _MemHandle:
@@ -425,6 +461,22 @@ class InMemoryBus:
     def liveliness_token(self, key: str) -> Handle:
         self.tokens.append(key)
         return _MemHandle(self.tokens, key)
+
+    def subscribe_keyed(self, key: str, callback: Callable[[str, bytes], None], *,
+                        max_bytes: int | None = None) -> Handle:
+        def on_data(k: str, data: bytes) -> None:
+            if max_bytes is None or len(data) <= max_bytes:
+                callback(k, data)
+
+        entry = (key, on_data)
+        self._subs.append(entry)
+        return _MemHandle(self._subs, entry)
+
+    def subscribe_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle:
+        for token in list(self.tokens):
+            if _key_matches(key, token):
+                callback(token, True)
+        return _MemHandle([], None)
 
     def close(self) -> None:
         self._subs.clear()

@@ -471,6 +471,20 @@ class ZenohConfig(Section):
     tls: TlsConfig | None = None
 
 
+# ----------------------------------------------------------------------------- recording
+
+
+class RecordSection(Section):
+    """Recording (`pickcell record`): the failed-job snapshot keeps the last `snapshot_s` seconds of
+    the cell's traffic and writes `<journal dir>/jobs/job-<id>.mcap` `after_s` after a job fails or is
+    rejected. `chunk_flush_s`: a chunk is closed at least this often, so a recorder killed outright
+    (SIGKILL, power loss) loses at most this much of its file."""
+
+    snapshot_s: float = Field(default=20.0, gt=0, le=600)
+    after_s: float = Field(default=2.0, ge=0, le=60)
+    chunk_flush_s: float = Field(default=1.0, gt=0, le=60)
+
+
 # ----------------------------------------------------------------------------- the cell
 
 
@@ -493,6 +507,7 @@ class CellConfig(Section):
     zenoh: ZenohConfig = ZenohConfig()
     limits: LimitsConfig = LimitsConfig()
     sim: SimConfig = SimConfig()
+    record: RecordSection = RecordSection()
 
     @model_validator(mode="after")
     def _names(self) -> CellConfig:

@@ -16,13 +16,19 @@ MESSAGES: tuple[type[BaseModel], ...] = (DetectionFrame, DeliveryEvent, JobStatu
                                          OperatorReply)
 
 
+def json_schema(model: type[BaseModel]) -> dict:
+    """The JSON Schema of one wire message (the exported file and the recorder's MCAP channel schema)."""
+    schema = model.model_json_schema(mode="serialization")
+    schema["$id"] = f"https://pickcell.dev/schemas/v1/{model.__name__}.schema.json"
+    return schema
+
+
 def export_schemas(directory: Path) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     out = []
     for model in MESSAGES:
         path = directory / f"{model.__name__}.schema.json"
-        schema = model.model_json_schema(mode="serialization")
-        schema["$id"] = f"https://pickcell.dev/schemas/v1/{model.__name__}.schema.json"
+        schema = json_schema(model)
         path.write_text(json.dumps(schema, indent=2) + "\n", encoding="utf-8")
         out.append(path)
     return out

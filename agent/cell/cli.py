@@ -344,6 +344,64 @@ def soak(
                               workdir=workdir, base_host=base_host, fault_rate=fault_rate, kinds=kinds))
 
 
+# ----------------------------------------------------------------------------- record, replay, ROS 2
+
+
+@app.command()
+def record(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The MCAP file to write.")] = None,
+    duration_s: Annotated[float | None, typer.Option("--duration-s", help="Stop after S seconds.")] = None,
+    key: Annotated[list[str] | None, typer.Option("--key", help="Key expression to record (repeatable); "
+                                                   "default pickcell/{cell_id}/**.")] = None,
+    snapshot_s: Annotated[float | None, typer.Option(
+        "--snapshot-s", help="Keep the last S s and write <journal dir>/jobs/job-<id>.mcap per failed or rejected job.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Record the cell's traffic into MCAP (Foxglove opens it), and/or snapshot every failed job."""
+    from agent.record.recorder import run_record
+
+    raise typer.Exit(run_record(config, connect=connect or [], out=out, duration_s=duration_s, key_exprs=key or [],
+                                snapshot_s=snapshot_s, tls_dir=tls, identity=identity))
+
+
+@app.command()
+def replay(
+    recording: Annotated[Path, typer.Argument(help="An MCAP file from `pickcell record`.")],
+    connect: ConnectOpt = None,
+    rate: Annotated[float, typer.Option(help="Speed factor: the recorded spacing divided by R.")] = 1.0,
+    cell_id: Annotated[str | None, typer.Option("--cell-id", help="Publish as this cell (keys and payloads).")] = None,
+    key: Annotated[list[str] | None, typer.Option("--key", help="Only these key expressions (repeatable).")] = None,
+    loop: Annotated[bool, typer.Option("--loop", help="Start over when the file ends.")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Offline: what the robot agent decides on the "
+                                          "recorded deliveries and frames, and why.")] = False,
+    config: ConfigOpt = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Re-publish a recording with its recorded spacing (stamps renewed), or explain its decisions."""
+    from agent.record.replay import run_replay
+
+    raise typer.Exit(run_replay(recording, connect=connect or [], rate=rate, cell_id=cell_id, key_exprs=key or [],
+                                loop=loop, explain=explain, config_path=config, tls_dir=tls, identity=identity))
+
+
+@app.command("ros2")
+def ros2_cmd(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    domain_id: Annotated[int, typer.Option("--domain-id", help="ROS_DOMAIN_ID of the ROS 2 side.")] = 0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Publish the cell into ROS 2 (rmw_zenoh format): /tf_static, /tf, /joint_states, detections, preview."""
+    from agent.ros2.bridge import run_ros2
+
+    raise typer.Exit(run_ros2(config, connect=connect or [], domain_id=domain_id, tls_dir=tls, identity=identity))
+
+
 # ----------------------------------------------------------------------------- robot
 
 

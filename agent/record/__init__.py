@@ -1,0 +1,1 @@
+"""Record and replay the cell: MCAP files, failed-job snapshots, the offline explanation."""
