@@ -313,13 +313,15 @@ def sim(
     workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
     base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
     preview_dir: Annotated[Path | None, typer.Option(help="Save the annotated preview stream here.")] = None,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="Record every cell to DIR/<cell_id>.mcap (and snapshot its failed jobs).")] = None,
 ) -> None:
     """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
     from agent.cell.sim import run_sim
 
     raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                              json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
-                             preview_dir=preview_dir))
+                             preview_dir=preview_dir, record_dir=record))
 
 
 @app.command()

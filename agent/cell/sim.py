@@ -106,6 +106,7 @@ class Cell:
     robot: Child | None = None
     tracker: Any = None
     results: list[JobResult] = field(default_factory=list)
+    recorder: Child | None = None  # `pickcell record` of this cell (sim --record)
 
 
 def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints: list[str],
@@ -152,7 +153,8 @@ class Progress:
 class Simulation:
     def __init__(self, config_path: Path | None, *, deliveries: int, seed: int, cells: int,
                  connect: list[str], calibrate: bool = False, workdir: Path | None = None,
-                 base_host: str = "127.0.0.1", progress: bool = True, preview_dir: Path | None = None) -> None:
+                 base_host: str = "127.0.0.1", progress: bool = True, preview_dir: Path | None = None,
+                 record_dir: Path | None = None) -> None:
         if deliveries < 0:
             raise ConfigError(f"--deliveries must be >= 0, got {deliveries}")
         if not 1 <= cells <= 200:
@@ -175,6 +177,7 @@ class Simulation:
         self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="pickcell-sim-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.preview_dir = preview_dir
+        self.record_dir = Path(record_dir) if record_dir is not None else None  # `--record DIR`: DIR/<cell_id>.mcap
         self.router: Child | None = None
         self.cells: list[Cell] = []
         self.bus: ZenohBus | None = None
@@ -224,6 +227,10 @@ class Simulation:
         self.bus = ZenohBus(zenoh_config_json(connect=endpoints))
         from agent.cell.amr import DeliveryTracker
 
+        if self.record_dir is not None:
+            from agent.record.sim_record import start_recorders
+
+            start_recorders(self)
         for cell in self.cells:
             cdir = cell.config_path.parent
             vcmd = [*_cli(), "vision", "--config", str(cell.config_path), "--connect", self.endpoints[0]]
@@ -295,6 +302,9 @@ class Simulation:
         for cell in self.cells:
             if cell.vision is not None:
                 cell.vision.stop()
+        for cell in self.cells:
+            if cell.recorder is not None:  # after the agents: their last words are in the file
+                cell.recorder.stop(timeout_s=20.0)
         for cell in self.cells:
             if cell.mock is not None:
                 cell.mock.stop()
@@ -420,9 +430,11 @@ def table(results: list[JobResult]) -> str:
 
 def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cells: int = 1,
             connect: list[str] | None = None, json_out: bool = False, calibrate: bool = False,
-            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None) -> int:
+            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None,
+            record_dir: Path | None = None) -> int:
     sim = Simulation(config_path, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
-                     calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir)
+                     calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir,
+                     record_dir=record_dir)
     stop_requested = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -128,6 +128,17 @@ def describer(cfg: CellConfig, config_path: Path | None, endpoints: list[str], k
     return describe
 
 
+def _announce(bus: Bus, cell_id: str) -> Handle | None:
+    """The recorder's liveliness token, declared once it is subscribed (`pickcell sim` waits for it)."""
+    from schemas import keys
+
+    try:
+        return bus.liveliness_token(keys.alive_key(cell_id, "record", "mcap"))
+    except Exception as e:  # an ACL without token rights: recording goes on without it
+        log.info("no liveliness token for the recorder: %s", e)
+        return None
+
+
 def run_record(config_path: Path | None, *, connect: list[str], out: Path | None, duration_s: float | None,
                key_exprs: list[str], snapshot_s: float | None, tls_dir: Path | None = None,
                identity: str | None = None, stop: threading.Event | None = None) -> int:
@@ -169,11 +180,17 @@ def run_record(config_path: Path | None, *, connect: list[str], out: Path | None
         try:
             tap.start()
         except Exception:
-            if sink is not None:
+            if sink is not None:  # nothing was recorded: leave no empty file behind
                 sink.close()
+                sink.path.unlink(missing_ok=True)
             raise
+        token = _announce(bus, cfg.cell.id)
         log.warning("recording %s%s%s", ", ".join(key_exprs), f" into {out}" if out else "",
                     f"; failed-job snapshots of {snapshot_s:.0f} s into {snapshot_dir(cfg)}" if snapshot_s else "")
-        service.run(stop, duration_s)
+        try:
+            service.run(stop, duration_s)
+        finally:
+            if token is not None:
+                token.undeclare()
     log.warning("recorded %d messages%s", service.entries, f" into {out}" if out else "")
     return 0

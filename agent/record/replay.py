@@ -48,17 +48,23 @@ class Recording:
     def messages(self) -> Iterator[Recorded]:
         """Every message in log-time order (a file cut short is read up to its last complete chunk)."""
         from mcap.exceptions import McapError
-        from mcap.reader import make_reader
+        from mcap.reader import NonSeekingReader, make_reader
 
         with open(self.path, "rb") as f:
-            reader = make_reader(f)
             try:
-                for schema, channel, msg in reader.iter_messages(log_time_order=True):
+                make_reader(f).get_summary()  # a file closed cleanly: its indexes give log-time order
+                f.seek(0)
+                it = make_reader(f).iter_messages(log_time_order=True)
+            except (McapError, EOFError, ValueError):  # cut short (killed recorder): stream it, in arrival order
+                f.seek(0)
+                it = NonSeekingReader(f).iter_messages(log_time_order=False)
+            try:
+                for schema, channel, msg in it:
                     name = schema.name if schema is not None else ""
                     yield Recorded(channel.topic, channel.metadata.get("pickcell.kind") or kind_of_schema(name),
                                    name, msg.log_time, msg.publish_time, msg.data)
             except (McapError, EOFError, ValueError) as e:
-                log.warning("%s ends early (%s): read up to its last complete chunk", self.path, e)
+                log.warning("%s ends early (%s): read up to its last complete chunk", self.path, e or "end of file")
 
 
 def open_recording(path: Path) -> Recording:
