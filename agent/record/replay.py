@@ -22,7 +22,7 @@ from pathlib import Path
 
 from agent.record.channels import cell_of, decode, kind_of_schema, restamp, rewrite_cell
 from schemas.bus import Bus, Handle, key_matches
-from schemas.errors import ConfigError, PickcellError
+from schemas.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +200,8 @@ def run_replay(path: Path, *, connect: list[str], rate: float, cell_id: str | No
 
     from schemas import keys as keys_mod
 
+    if not rate > 0:
+        raise ConfigError(f"--rate must be > 0, got {rate}")
     rec = open_recording(path)
     if explain:
         from agent.record.explain import explain_recording
@@ -217,10 +219,6 @@ def run_replay(path: Path, *, connect: list[str], rate: float, cell_id: str | No
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     with open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:
-        rp = Replayer(bus, rec, rate=rate, cell_id=cell_id, key_exprs=key_exprs, loop=loop)
-        try:
-            n = rp.run(stop)
-        except PickcellError:
-            raise
+        n = Replayer(bus, rec, rate=rate, cell_id=cell_id, key_exprs=key_exprs, loop=loop).run(stop)
     log.warning("replayed %d messages from %s%s", n, path, f" as cell {cell_id}" if cell_id else "")
     return 0
