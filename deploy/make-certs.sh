@@ -3,7 +3,7 @@
 # one client certificate per agent identity. EC P-256 keys in PKCS8 PEM (what zenoh 1.10 loads).
 #
 #   deploy/make-certs.sh --out DIR --cell CELL_ID [--ca CA_DIR] [--host NAME_OR_IP]...
-#                        [--identities "vision robot amr monitor operator"] [--days N]
+#                        [--identities "vision robot amr monitor operator record ros2"] [--days N]
 #
 # Writes into DIR:
 #   ca.pem                   the CA certificate (every router and agent trusts it)
@@ -19,7 +19,7 @@ set -euo pipefail
 usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 die() { echo "make-certs: error: $*" >&2; exit 2; }
 
-out="" cell="" ca_dir="" days=825 identities="vision robot amr monitor operator"
+out="" cell="" ca_dir="" days=825 identities="vision robot amr monitor operator record ros2"
 hosts=()
 while [[ $# -gt 0 ]]; do
     case "$1" in

@@ -456,6 +456,19 @@ calibrate_app.command("handeye")(_calibrate_handeye)
 calibrate_app.command("hand-eye", hidden=True)(_calibrate_handeye)
 
 
+@bench_app.command("record")
+def bench_record(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds measured per repetition.")] = 20.0,
+    repeats: Annotated[int, typer.Option(help="Repetitions.")] = 2,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """`pickcell record` at 30 Hz detections, 10 Hz state, 2 Hz previews: CPU % of one core and MB/h, vs a receive-only baseline."""
+    from agent.record.bench import run_bench_record
+
+    raise typer.Exit(run_bench_record(config, duration_s=duration_s, repeats=repeats, json_out=json_out))
+
+
 @bench_app.command("robot")
 def bench_robot(
     deliveries: Annotated[int, typer.Option(help="Deliveries (one full job each).")] = 30,

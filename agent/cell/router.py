@@ -34,7 +34,20 @@ ROLES: dict[str, str] = {
     "monitor": "reads everything of the cell, queries vision/latest; publishes nothing, no operator actions",
     "operator": ("queries the operator/** actions the robot agent serves (clear-attention, ...) and reads "
                  "what monitor reads; publishes nothing"),
+    "record": ("the recorder and failed-job snapshot service (`pickcell record`): reads everything of the cell, "
+               "declares its own alive/record/** token; publishes nothing"),
+    "ros2": ("the ROS 2 side (`pickcell ros2` and a ROS 2 machine's rmw_zenoh session): reads what monitor reads; "
+             "publishes, subscribes, serves and asks only ROS 2 keys of its domain (<domain>/**, @ros2_lv/<domain>/**); "
+             "nothing under pickcell/**"),
 }
+ROS2_DOMAIN_ID = 0  # the ROS_DOMAIN_ID the ros2 identity is granted (pickcell ros2 --domain-id)
+
+
+def ros2_keys(domain_id: int = ROS2_DOMAIN_ID) -> tuple[list[str], list[str]]:
+    """(data keys, liveliness keys) of ROS 2 over rmw_zenoh on one domain. `@adv` is a verbatim chunk
+    (no wildcard matches it): the caches and the publisher detection of transient-local topics."""
+    d = int(domain_id)
+    return [f"{d}/**", f"{d}/**/@adv/**"], [f"@ros2_lv/{d}/**", f"{d}/**/@adv/**"]
 
 
 def run_router(listen: list[str], connect: list[str], zenoh_config: Path | None = None,
@@ -141,6 +154,12 @@ def role_grants(role: str, cell_id: str) -> list[Grant]:
         return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"]) + _watch(alive)
     if role == "operator":  # the monitor's reads, plus the operator actions (which move the arm's state)
         return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"] + operator) + _watch(alive)
+    if role == "record":
+        return _subscribe([f"{c}/**"]) + _watch(alive) + _token(own_alive)
+    if role == "ros2":  # reads the cell; everything it may write is ROS 2 traffic of its domain
+        data, lv = ros2_keys()
+        return (_subscribe([f"{c}/**"] + data) + _publish(data) + _serve(data) + _ask(data) + _token(lv)
+                + _watch(alive + lv))
     raise ConfigError(f"unknown identity role {role!r}; known: {', '.join(ROLES)}")
 
 

@@ -34,6 +34,17 @@ def default_keys(cell_id: str) -> list[str]:
     return [f"pickcell/{cell_id}/**"]
 
 
+def token_keys(key_exprs: Sequence[str]) -> list[str]:
+    """Where to watch liveliness tokens for each recorded key: a whole cell (`pickcell/<cell>/**`)
+    has its tokens under `pickcell/<cell>/alive/**` (the one place the deploy ACL lets a recorder watch)."""
+    out = []
+    for k in key_exprs:
+        parts = k.split("/")
+        out.append(f"{parts[0]}/{parts[1]}/alive/**" if len(parts) == 3 and parts[0] == "pickcell" and parts[2] == "**"
+                   else k)
+    return out
+
+
 class Tap:
     """Subscribes the keys (samples and liveliness tokens) and queues what arrives, stamped."""
 
@@ -49,10 +60,10 @@ class Tap:
         self.queue.put(Entry(time.time_ns(), key, b"", "alive" if alive else "gone"))
 
     def start(self) -> None:
-        for k in self.key_exprs:
+        for k, tk in zip(self.key_exprs, token_keys(self.key_exprs), strict=True):
             try:
                 self._handles.append(self.bus.subscribe_keyed(k, self._sample, max_bytes=self.max_bytes))
-                self._handles.append(self.bus.subscribe_liveliness(k, self._token))
+                self._handles.append(self.bus.subscribe_liveliness(tk, self._token))
             except BusError:
                 raise
             except Exception as e:  # zenoh refuses a malformed key expression

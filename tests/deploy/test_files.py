@@ -58,9 +58,12 @@ def test_example_configs_load_in_zenoh_and_match_the_renderer(name):
 def test_acl_subjects_are_the_certificate_cns():
     conf = cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"])
     cns = {cn for s in conf["access_control"]["subjects"] for cn in s["cert_common_names"]}
-    assert cns == {"vision.cell-7", "robot.cell-7", "amr.cell-7", "monitor.cell-7", "operator.cell-7"}
-    keys = {k for r in conf["access_control"]["rules"] for k in r["key_exprs"]}
+    assert cns == {"vision.cell-7", "robot.cell-7", "amr.cell-7", "monitor.cell-7", "operator.cell-7", "record.cell-7",
+                   "ros2.cell-7"}
+    keys = {k for r in conf["access_control"]["rules"] if not r["id"].startswith("ros2.") for k in r["key_exprs"]}
     assert all(k.startswith("pickcell/cell-7/") for k in keys)
+    ros2 = {k for r in conf["access_control"]["rules"] if r["id"].startswith("ros2.") for k in r["key_exprs"]}
+    assert {k for k in ros2 if not k.startswith("pickcell/cell-7/")} == {"0/**", "0/**/@adv/**", "@ros2_lv/0/**"}
     vision_puts = [r for r in conf["access_control"]["rules"]
                    if r["id"].startswith("vision.") and "put" in r["messages"] and r["flows"] == ["ingress"]]
     assert [r["key_exprs"] for r in vision_puts] == [["pickcell/cell-7/vision/**"]]
@@ -132,7 +135,8 @@ def test_router_with_a_broken_config_file_fails_with_one_line(tmp_path):
 
 
 def test_systemd_units_parse():
-    assert {u.name for u in UNITS} == {"pickcell-router.service", "pickcell-vision.service", "pickcell-robot.service"}
+    assert {u.name for u in UNITS} == {"pickcell-router.service", "pickcell-vision.service", "pickcell-robot.service",
+                                      "pickcell-record.service", "pickcell-ros2.service"}
     for unit in UNITS:
         cp = configparser.ConfigParser(strict=True, interpolation=None)
         cp.optionxform = str  # systemd keys are case-sensitive
