@@ -144,7 +144,7 @@ def run_bench_record(config_path: Path | None, *, duration_s: float = 20.0, repe
                     base.stdout.readline()
                     ready = threading.Event()
                     h = bus.subscribe_liveliness(keys.alive_key(cfg.cell.id, "record", "mcap"),
-                                                 lambda _k, alive: alive and ready.set())
+                                                 lambda _k, alive, ev=ready: alive and ev.set())
                     wait_until(ready.is_set, 30, "the recorder's liveliness token", alive=rec)
                     h.undeclare()
                     traffic = Traffic(bus, cfg, jpeg)
