@@ -36,6 +36,7 @@ from schemas.vision import DetectionFrame
 @dataclass
 class Traffic:
     deliveries: list[tuple[int, DeliveryEvent]] = field(default_factory=list)  # first arrival of each
+    unseen: set[str] = field(default_factory=set)  # deliveries known only from their JobStatus (window began later)
     statuses: dict[str, list[tuple[int, JobStatus]]] = field(default_factory=dict)  # by delivery id
     frames: list[tuple[int, DetectionFrame]] = field(default_factory=list)
     states: list[tuple[int, RobotState]] = field(default_factory=list)
@@ -76,6 +77,7 @@ def load_traffic(rec: Recording) -> Traffic:
         first_ns, st = st_list[0]
         if st.delivery_id not in seen:
             seen.add(st.delivery_id)
+            t.unseen.add(st.delivery_id)
             t.deliveries.append((first_ns, DeliveryEvent(cell_id=st.cell_id, stamp_ns=max(0, first_ns - 1),
                                                          delivery_id=st.delivery_id)))
     t.deliveries.sort(key=lambda x: x[0])
@@ -185,6 +187,11 @@ def explain_delivery(cfg: CellConfig, t: Traffic, arrival_ns: int, ev: DeliveryE
         lines.append(f"  recorded outcome: last seen {statuses[-1][1].state.value} (the recording ends before the end)")
     else:
         lines.append("  recorded outcome: no JobStatus recorded")
+    if ev.delivery_id in t.unseen:
+        last = (terminal or statuses[-1])[1]
+        return [f"delivery {ev.delivery_id} ({job}): its DeliveryEvent is before the recording's window",
+                f"  recorded: {last.state.value}" + (f": {last.reason}" if last.reason else ""),
+                "  not decided again: the delivery's stamp and the frames the agent had then are not in the recording"]
     min_stamp_ns = ev.stamp_ns - int(cfg.pick.detection_lead_s * 1e9)
     v = decide(cfg, t, ev.label, min_stamp_ns, start_ns)
     lines.append(f"  the agent's checks over the recorded frames (robot.checks.check_pick), from "
@@ -208,7 +215,8 @@ def explain_delivery(cfg: CellConfig, t: Traffic, arrival_ns: int, ev: DeliveryE
         if terminal is not None and terminal[1].state.value == "rejected":
             lines.append(f"    the agent's recorded verdict: rejected: {terminal[1].reason}")
         elif terminal is not None:
-            lines.append(f"    the controller accepted the poses (the job went on to {terminal[1].state.value})")
+            lines.append(f"    the controller accepted the poses: the job moved and ended {terminal[1].state.value}"
+                         + (f" ({terminal[1].reason})" if terminal[1].reason else ""))
     else:
         lines.append(f"  decision: REJECT: {v.got.reason}")
         if v.recording_ended:

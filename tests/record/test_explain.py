@@ -58,7 +58,7 @@ def test_unsettled_then_settled_picks_and_names_the_frame(tmp_path):
     assert "decision: PICK red-puck (frame seq 60," in out
     assert "unsettled detection" in out  # the frames it waited on before
     assert "grasp plan (robot.planner.plan_grasp): grasp [0.350, -0.020, 0.030" in out
-    assert "recorded outcome: loaded" in out and "the controller accepted the poses" in out
+    assert "recorded outcome: loaded" in out and "the controller accepted the poses: the job moved and ended loaded" in out
 
 
 def test_no_detection_at_all_times_out(tmp_path):
@@ -79,3 +79,11 @@ def test_cli_explain_and_its_errors(tmp_path):
     r = subprocess.run([*pickcell_cmd(), "replay", str(tmp_path / "junk.mcap"), "--explain"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_delivery_before_the_window_is_not_decided_again(tmp_path):
+    es = [frame("cell-1", i, T0_NS + i * S // 30, detection()) for i in range(30)]
+    es.append(status("cell-1", "d0", T0_NS + S // 2, JobState.FAILED, "protective stop during descend"))
+    out = explain(tmp_path, es)
+    assert "delivery d0 (job-d0): its DeliveryEvent is before the recording's window" in out
+    assert "recorded: failed: protective stop during descend" in out and "decision:" not in out
