@@ -15,23 +15,24 @@ from agent.ros2 import rmw
 from agent.ros2.bridge import Ros2Bridge, node_name
 from schemas import keys
 from schemas.bus import ZenohBus, zenoh_config_json
-from schemas.config import load_config
+from schemas import frames
+from schemas.config import load_config, parse_config
 from schemas.robot import RobotState
 from schemas.vision import Detection, DetectionFrame, PixelBox
 from tests.conftest import EXAMPLE_CONFIG, wait_for
 
 pytestmark = pytest.mark.integration
 
-# A camera pose that is not the example's: a rotation about a tilted axis and an odd translation.
-T_BASE_CAMERA = [[0.0, -0.8, 0.6, 0.351], [-1.0, 0.0, 0.0, -0.0123456789], [0.0, -0.6, -0.8, 0.690123456789],
-                 [0.0, 0.0, 0.0, 1.0]]
+# A camera pose that is not the example's: a rotation about a tilted axis by 3.1 rad, an odd translation.
+T_BASE_CAMERA = frames.make_T(frames.rotvec_to_R([0.31, -1.23, 2.87]), [0.351, -0.0123456789, 0.690123456789]).tolist()
 
 
 @pytest.fixture
 def cfg():
     base = load_config(EXAMPLE_CONFIG)
-    return base.model_copy(update={"handeye": base.handeye.model_copy(update={"T_base_camera": tuple(
-        tuple(r) for r in T_BASE_CAMERA)})})
+    return parse_config({**base.model_dump(mode="json", exclude_none=True),
+                         "handeye": {**base.handeye.model_dump(mode="json", exclude_none=True),
+                                     "T_base_camera": T_BASE_CAMERA}})
 
 
 @pytest.fixture
