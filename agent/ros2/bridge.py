@@ -35,6 +35,7 @@ from robot.planner import detection_to_base
 from schemas import frames, keys
 from schemas.bus import Handle, ZenohBus
 from schemas.config import CellConfig
+from schemas.errors import ConfigError
 from schemas.robot import RobotState
 from schemas.vision import DetectionFrame
 
@@ -86,12 +87,15 @@ def T_base_tool0(state: RobotState, cfg: CellConfig) -> np.ndarray | None:
     return T_base_tcp @ frames.inv(frames.pose_to_T(cfg.robot.tcp_offset_pose))
 
 
+def check_domain(domain_id: int) -> int:
+    if not 0 <= domain_id <= 232:
+        raise ConfigError(f"--domain-id must be 0..232 (ROS_DOMAIN_ID), got {domain_id}")
+    return domain_id
+
+
 class Ros2Bridge:
     def __init__(self, cfg: CellConfig, bus: ZenohBus, domain_id: int = 0) -> None:
-        if not 0 <= domain_id <= 232:
-            from schemas.errors import ConfigError
-
-            raise ConfigError(f"--domain-id must be 0..232 (ROS_DOMAIN_ID), got {domain_id}")
+        check_domain(domain_id)
         self.cfg, self.bus = cfg, bus
         self.node = Ros2Node(bus.session, domain_id, node_name(cfg.cell.id))
         c = cfg.cell.id
@@ -157,6 +161,7 @@ def run_ros2(config_path: Path | None, *, connect: list[str], domain_id: int, tl
     from schemas.tls import open_bus
 
     cfg = load_config(config_path)
+    check_domain(domain_id)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -13,9 +13,8 @@ import pytest
 from agent.ros2 import messages as M
 from agent.ros2 import rmw
 from agent.ros2.bridge import Ros2Bridge, node_name
-from schemas import keys
+from schemas import frames, keys
 from schemas.bus import ZenohBus, zenoh_config_json
-from schemas import frames
 from schemas.config import load_config, parse_config
 from schemas.robot import RobotState
 from schemas.vision import Detection, DetectionFrame, PixelBox

@@ -96,3 +96,13 @@ def test_topics_of_any_cell_id_are_valid_ros_names(cell):
     for rest in ("detections", "preview/compressed"):
         rmw.check_topic(B.cell_topic(cell, rest))
     assert B.node_name(cell).replace("_", "").isalnum()
+
+
+def test_cli_refuses_a_bad_domain_id_in_one_line():
+    import subprocess
+
+    from tests.conftest import REPO, pickcell_cmd
+
+    r = subprocess.run([*pickcell_cmd(), "ros2", "--config", str(EXAMPLE_CONFIG), "--domain-id", "300"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--domain-id must be 0..232" in r.stderr and "Traceback" not in r.stderr
