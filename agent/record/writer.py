@@ -85,8 +85,11 @@ class McapSink:
         cid = self._channel(spec)
         publish_ns, data = encode(entry, spec, self.frame_id)
         self._seq[cid] += 1
-        self._w.add_message(channel_id=cid, log_time=entry.log_ns, data=data, publish_time=publish_ns,
-                            sequence=self._seq[cid])
+        try:
+            self._w.add_message(channel_id=cid, log_time=entry.log_ns, data=data, publish_time=publish_ns,
+                                sequence=self._seq[cid])
+        except OSError as e:  # disk full, the file's device gone: a clear end, not a traceback
+            raise PickcellError(f"cannot write {self.path}: {e.strerror or e}") from None
         self.messages += 1
 
     def tick(self, now_s: float | None = None) -> None:
@@ -94,7 +97,10 @@ class McapSink:
         now_s = time.monotonic() if now_s is None else now_s
         if now_s - self._last_flush >= self.chunk_flush_s:
             self._last_flush = now_s
-            self._w.flush()
+            try:
+                self._w.flush()
+            except OSError as e:
+                raise PickcellError(f"cannot write {self.path}: {e.strerror or e}") from None
 
     def close(self) -> None:
         if self.closed:
@@ -102,6 +108,11 @@ class McapSink:
         self.closed = True
         try:
             self._w.finish()
+        except OSError as e:
+            log.error("cannot finish %s: %s (it is readable up to its last chunk)", self.path, e.strerror or e)
         finally:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as e:
+                log.error("cannot close %s: %s", self.path, e.strerror or e)
         log.info("recording %s closed: %d messages on %d channels", self.path, self.messages, len(self._channels))
