@@ -74,3 +74,20 @@ def test_sink_file_reads_back_with_summary_metadata_and_attachment(tmp_path):
         msgs = list(r.iter_messages(topics=["pickcell/cell-1/vision/detections"]))
         assert [m.publish_time for _, _, m in msgs] == [T0_NS + i * 33_000_000 for i in range(30)]
         assert all(m.log_time == m.publish_time + 2_000_000 for _, _, m in msgs)
+
+
+def test_a_full_disk_is_a_clear_error():
+    import os
+
+    import pytest
+
+    from agent.record.writer import McapSink
+    from schemas.errors import PickcellError
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    sink = McapSink("/dev/full")
+    sink.write(frame("cell-1", 1, T0_NS, detection()))
+    with pytest.raises(PickcellError, match="cannot write /dev/full"):
+        sink.tick(now_s=1e12)
+    sink.close()  # logs, does not raise
