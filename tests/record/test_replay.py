@@ -92,3 +92,21 @@ def test_cli_replay_with_a_key_filter(router_endpoint, tmp_path):
     r = subprocess.run([*pickcell_cmd(), "replay", str(path), "--rate", "0"], cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "--rate must be > 0" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_loop_starts_over_until_stopped(tmp_path):
+    from schemas.bus import InMemoryBus
+
+    path = write_mcap(tmp_path / "short.mcap", [frame("cell-1", i, T0_NS + i * S // 100, detection()) for i in range(3)])
+    bus = InMemoryBus()
+    stop = threading.Event()
+    seqs: list[int] = []
+
+    def on(_key: str, data: bytes) -> None:
+        seqs.append(json.loads(data)["seq"])
+        if len(seqs) >= 7:
+            stop.set()
+
+    bus.subscribe_keyed("pickcell/**", on)
+    Replayer(bus, open_recording(path), rate=4.0, loop=True).run(stop)
+    assert seqs[:7] == [0, 1, 2, 0, 1, 2, 0]
