@@ -59,6 +59,7 @@ def test_replay_into_a_fresh_cell_keeps_count_and_spacing(router_endpoint, tmp_p
                           or counter.of("/sync")), 10, interval_s=0.05, what="the subscriber's route")
         n = Replayer(pub, rec, rate=rate, cell_id="cell-9").run()
         wait_for(lambda: len(counter.of("/detections")) >= 90, 10, what="every replayed frame")
+        wait_for(lambda: ("pickcell/cell-9/alive/vision/cam-1", False) in tokens, 10, what="the token's end")
         counter.h.undeclare()
         lh.undeclare()
     assert n == 90 + 30 + 6 + 1 + 2
