@@ -298,7 +298,8 @@ class Simulation:
         for cell in self.cells:
             procs += [cell.robot.proc if cell.robot is not None else None,
                       cell.vision.proc if cell.vision is not None else None,
-                      getattr(cell.mock, "proc", None)]
+                      getattr(cell.mock, "proc", None),
+                      cell.recorder.proc if cell.recorder is not None else None]
         for p in procs:
             if p is not None and p.poll() is None:
                 with contextlib.suppress(OSError):
