@@ -89,10 +89,15 @@ def test_protective_stop_snapshot_replays_and_a_rejected_delivery_is_explained(r
         wait_for(lambda: (pub.publish_bytes("pickcell/replayed-1/sync", b"{}", encoding="application/json")
                           or any(k.endswith("/sync") for _, k in got)), 10, interval_s=0.05, what="route")
         Replayer(pub, rec1, cell_id="replayed-1").run()
-        n_frames = counts["pickcell/cell-1/vision/detections"]
-        wait_for(lambda: sum(k.endswith("/detections") for _, k in got) >= n_frames, 10, what="replayed frames")
+
+        def arrived() -> collections.Counter[str]:
+            with lock:
+                return collections.Counter(k.replace("replayed-1", "cell-1") for _, k in got if not k.endswith("/sync"))
+
+        wanted = {t: n for t, n in counts.items() if "/alive/" not in t}
+        wait_for(lambda: all(arrived()[t] >= n for t, n in wanted.items()), 15, what="every replayed message")
         h.undeclare()
-    arrived = collections.Counter(k.replace("replayed-1", "cell-1") for _, k in got if not k.endswith("/sync"))
+    arrived = arrived()
     for topic, n in counts.items():
         if "/alive/" not in topic:
             assert arrived[topic] == n, (topic, arrived[topic], n)
