@@ -331,13 +331,15 @@ def sim(
         "--amr", help="vda5050: a simulated VDA 5050 vehicle delivers, through `pickcell amr-bridge` over MQTT.")] = None,
     mqtt: Annotated[str | None, typer.Option(
         "--mqtt", help="With --amr: the broker, mqtt://HOST:PORT (default: start Mosquitto on a free loopback port).")] = None,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="Record every cell to DIR/<cell_id>.mcap (and snapshot its failed jobs).")] = None,
 ) -> None:
     """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
     from agent.cell.sim import run_sim
 
     raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                              json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
-                             preview_dir=preview_dir, amr=amr, mqtt=mqtt))
+                             preview_dir=preview_dir, amr=amr, mqtt=mqtt, record_dir=record))
 
 
 @app.command()
@@ -360,6 +362,64 @@ def soak(
     kinds = tuple(k.strip() for k in faults.split(",") if k.strip()) if faults is not None else None
     raise typer.Exit(run_soak(config, deliveries=deliveries, seed=seed, cells=cells, json_out=json_out,
                               workdir=workdir, base_host=base_host, fault_rate=fault_rate, kinds=kinds))
+
+
+# ----------------------------------------------------------------------------- record, replay, ROS 2
+
+
+@app.command()
+def record(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The MCAP file to write.")] = None,
+    duration_s: Annotated[float | None, typer.Option("--duration-s", help="Stop after S seconds.")] = None,
+    key: Annotated[list[str] | None, typer.Option("--key", help="Key expression to record (repeatable); "
+                                                   "default pickcell/{cell_id}/**.")] = None,
+    snapshot_s: Annotated[float | None, typer.Option(
+        "--snapshot-s", help="Keep the last S s and write <journal dir>/jobs/job-<id>.mcap per failed or rejected job.")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Record the cell's traffic into MCAP (Foxglove opens it), and/or snapshot every failed job."""
+    from agent.record.recorder import run_record
+
+    raise typer.Exit(run_record(config, connect=connect or [], out=out, duration_s=duration_s, key_exprs=key or [],
+                                snapshot_s=snapshot_s, tls_dir=tls, identity=identity))
+
+
+@app.command()
+def replay(
+    recording: Annotated[Path, typer.Argument(help="An MCAP file from `pickcell record`.")],
+    connect: ConnectOpt = None,
+    rate: Annotated[float, typer.Option(help="Speed factor: the recorded spacing divided by R.")] = 1.0,
+    cell_id: Annotated[str | None, typer.Option("--cell-id", help="Publish as this cell (keys and payloads).")] = None,
+    key: Annotated[list[str] | None, typer.Option("--key", help="Only these key expressions (repeatable).")] = None,
+    loop: Annotated[bool, typer.Option("--loop", help="Start over when the file ends.")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Offline: what the robot agent decides on the "
+                                          "recorded deliveries and frames, and why.")] = False,
+    config: ConfigOpt = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Re-publish a recording with its recorded spacing (stamps renewed), or explain its decisions."""
+    from agent.record.replay import run_replay
+
+    raise typer.Exit(run_replay(recording, connect=connect or [], rate=rate, cell_id=cell_id, key_exprs=key or [],
+                                loop=loop, explain=explain, config_path=config, tls_dir=tls, identity=identity))
+
+
+@app.command("ros2")
+def ros2_cmd(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    domain_id: Annotated[int, typer.Option("--domain-id", help="ROS_DOMAIN_ID of the ROS 2 side.")] = 0,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+) -> None:
+    """Publish the cell into ROS 2 (rmw_zenoh format): /tf_static, /tf, /joint_states, detections, preview."""
+    from agent.ros2.bridge import run_ros2
+
+    raise typer.Exit(run_ros2(config, connect=connect or [], domain_id=domain_id, tls_dir=tls, identity=identity))
 
 
 # ----------------------------------------------------------------------------- robot
@@ -412,6 +472,19 @@ def _calibrate_handeye(
 
 calibrate_app.command("handeye")(_calibrate_handeye)
 calibrate_app.command("hand-eye", hidden=True)(_calibrate_handeye)
+
+
+@bench_app.command("record")
+def bench_record(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds measured per repetition.")] = 20.0,
+    repeats: Annotated[int, typer.Option(help="Repetitions.")] = 2,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+) -> None:
+    """`pickcell record` at 30 Hz detections, 10 Hz state, 2 Hz previews: CPU % of one core and MB/h, vs a receive-only baseline."""
+    from agent.record.bench import run_bench_record
+
+    raise typer.Exit(run_bench_record(config, duration_s=duration_s, repeats=repeats, json_out=json_out))
 
 
 @bench_app.command("robot")
