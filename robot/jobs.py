@@ -32,7 +32,7 @@ class JobBoard:
             msg = JobStatus(cell_id=self.cell_id, stamp_ns=self.clock.wall_ns(), job_id=rec.job_id,
                             delivery_id=rec.delivery_id, state=rec.state, reason=rec.reason, step=rec.step,
                             grasp_pose_base=tuple(rec.grasp_pose) if rec.grasp_pose else None, cycle_s=rec.cycle_s,
-                            latency_ms=latency_ms)
+                            latency_ms=latency_ms, attempt=rec.attempt)
             key = keys.job_key(self.cell_id, rec.job_id)
         except (ValidationError, BusError) as e:  # a journal row from before the id checks, say
             self.counters["unpublishable_jobs"] += 1

@@ -41,6 +41,7 @@ from robot.jobs import JobBoard
 from robot.journal import JobRecord, Journal
 from robot.latency import LatencyRecorder
 from robot.motion import JobStopped, Motion
+from robot.operator import OperatorActions, PauseGate, wait_while_paused
 from robot.recovery import Recovery
 from robot.runner import JobRunner, Pictures
 from robot.supervision import DriverSupervisor, StatePublisher
@@ -82,10 +83,14 @@ class RobotAgent:
                                  keys.operator_key(self.cell_id, CLEAR_ATTENTION))
         self.state = StatePublisher(cfg, bus, arm, self.clock, self.counters, self._health)
         self.pictures = Pictures(journal.path)
+        self.pause = PauseGate(journal)  # operator pause: the worker takes no new job while set
         self.runner = JobRunner(cfg, board=self.board, motion=self.motion, recovery=self.recovery,
                                 targets=self.targets, detections=self.detections, latency=self.latency,
                                 pictures=self.pictures, last_state=lambda: self.state.last,
                                 counters=self.counters, clock=self.clock, dry_run=dry_run)
+        self.operator = OperatorActions(self.cell_id, journal=journal, board=self.board, jobs=self._jobs,
+                                        pause=self.pause, arm=arm, clock=self.clock,
+                                        current_job=lambda: self.runner.current_job_id, picture_path=self.pictures.path)
         self._supervised: list[Supervised] = []
         self._handles: list[Handle] = []
         self._token: Handle | None = None
@@ -122,6 +127,8 @@ class RobotAgent:
             self.bus.queryable(keys.operator_key(c, CLEAR_ATTENTION), self.recovery.on_clear_attention,
                                max_bytes=lim.query_bytes),
         ]
+        self._handles += [self.bus.queryable(k, h, max_bytes=lim.query_bytes)  # type: ignore[arg-type]
+                          for k, h in self.operator.handlers().items()]
         rc = self.cfg.robot
         bodies = {"supervisor": DriverSupervisor(self.cfg, self.arm).run, "intake": self.intake.run,
                   "worker": self._work, "state": self.state.run}
@@ -173,7 +180,8 @@ class RobotAgent:
     def _health(self) -> dict:
         down_now = self.threads_down
         return {"current_job_id": self.current_job_id, "intake_running": "robot-intake" not in down_now,
-                "threads_down": down_now, "attention": self.attention, "rejected_payloads": self.rejected_payloads}
+                "threads_down": down_now, "attention": self.attention, "rejected_payloads": self.rejected_payloads,
+                "paused": self.pause.paused}
 
     def _set_token(self, alive: bool) -> None:
         with self._token_lock:
@@ -216,6 +224,8 @@ class RobotAgent:
             self.recovery.between_jobs(self.state.last)
             if self._jobs.empty():
                 self.runner.ask_ahead()
+            if wait_while_paused(self.pause, stop, self.idle):
+                continue
             try:
                 delivery_id = self._jobs.get_nowait()
             except queue.Empty:

@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=BaseModel)
 # The largest message any session of ours reassembles (zenoh's own default: 1 GiB). Well above every
 # `[limits]` default (the largest, a JPEG preview, is 4 MiB); the per-key limits are checked beneath it.
-QueryHandler = Callable[[str, bytes | None], BaseModel | None]
+# A handler replies with a model (JSON) or raw bytes (e.g. a JPEG), or not at all (None).
+QueryHandler = Callable[[str, bytes | None], BaseModel | bytes | None]
 
 
 class Handle(Protocol):
@@ -62,7 +63,12 @@ class Bus(Protocol):
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
               payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]: ...
 
+    def query_bytes(self, key: str, *, timeout_s: float = 1.0, payload: BaseModel | None = None,
+                    max_bytes: int | None = None) -> list[bytes]: ...
+
     def liveliness_token(self, key: str) -> Handle: ...
+
+    def watch_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle: ...
 
     def close(self) -> None: ...
 
@@ -276,7 +282,9 @@ class ZenohBus:
                     log.exception("queryable %s failed", key)
                     query.reply_err(f"error: {e}")
                     return
-                if reply is not None:
+                if isinstance(reply, bytes):
+                    query.reply(key, reply, encoding=z.Encoding.APPLICATION_OCTET_STREAM)
+                elif reply is not None:
                     query.reply(key, reply.model_dump_json(), encoding=z.Encoding.APPLICATION_JSON)
 
         return _ZHandle(self.session.declare_queryable(key, on_query))
@@ -296,8 +304,39 @@ class ZenohBus:
                 out.append(msg)
         return out
 
+    def query_bytes(self, key: str, *, timeout_s: float = 1.0, payload: BaseModel | None = None,
+                    max_bytes: int | None = None) -> list[bytes]:
+        """Raw replies (e.g. a JPEG); an error reply or one over `max_bytes` is dropped (logged)."""
+        out: list[bytes] = []
+        kwargs: dict[str, Any] = {"timeout": timeout_s}
+        if payload is not None:
+            kwargs["payload"] = payload.model_dump_json()
+        for reply in self.session.get(key, **kwargs):
+            if reply.ok is None:
+                log.debug("query %s: error reply %s", key, reply.err.payload.to_string())
+                continue
+            if max_bytes is not None and len(reply.ok.payload) > max_bytes:
+                _reject(key, "bytes reply", f"reply of {len(reply.ok.payload)} bytes is over the limit of {max_bytes}",
+                        self.rejected, self._warned)
+                continue
+            out.append(reply.ok.payload.to_bytes())
+        return out
+
     def liveliness_token(self, key: str) -> Handle:
         return _ZHandle(self.session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle:
+        """`callback(token_key, alive)` for every token matching `key`: those alive now (history),
+        then every appearance and disappearance."""
+        z = self._zenoh
+
+        def on_sample(sample: Any) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == z.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback for %s failed", key)
+
+        return _ZHandle(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
 
     def close(self) -> None:
         with self._lock:
@@ -337,6 +376,20 @@ class _MemHandle:
             self._registry.remove(self._entry)
 
 
+class _MemToken:
+    """A liveliness token of the in-memory bus: its watchers see it go when it is undeclared."""
+
+    def __init__(self, bus: InMemoryBus, key: str) -> None:
+        self._bus, self._key = bus, key
+
+    def undeclare(self) -> None:
+        if self._key in self._bus.tokens:
+            self._bus.tokens.remove(self._key)
+            for pattern, cb in list(self._bus._watchers):
+                if _key_matches(pattern, self._key):
+                    cb(self._key, False)
+
+
 class InMemoryBus:
     """A synchronous in-process bus for unit tests: scripted input, captured output.
 
@@ -350,6 +403,7 @@ class InMemoryBus:
         self._subs: list[tuple[str, Callable[[str, bytes], None]]] = []
         self._queryables: list[tuple[str, QueryHandler]] = []
         self.tokens: list[str] = []
+        self._watchers: list[tuple[str, Callable[[str, bool], None]]] = []
 
     def __enter__(self) -> InMemoryBus:
         return self
@@ -415,16 +469,38 @@ class InMemoryBus:
         for pattern, handler in list(self._queryables):
             if _key_matches(pattern, key) or _key_matches(key, pattern):
                 reply = handler("", body)
-                if reply is not None:
+                if isinstance(reply, BaseModel):
                     msg = _decode(model, key, reply.model_dump_json().encode(), self.rejected, self._warned,
                                   max_bytes)
                     if msg is not None:
                         out.append(msg)
         return out
 
+    def query_bytes(self, key: str, *, timeout_s: float = 1.0, payload: BaseModel | None = None,
+                    max_bytes: int | None = None) -> list[bytes]:
+        out = []
+        body = payload.model_dump_json().encode() if payload is not None else None
+        for pattern, handler in list(self._queryables):
+            if _key_matches(pattern, key) or _key_matches(key, pattern):
+                reply = handler("", body)
+                if isinstance(reply, bytes) and (max_bytes is None or len(reply) <= max_bytes):
+                    out.append(reply)
+        return out
+
     def liveliness_token(self, key: str) -> Handle:
         self.tokens.append(key)
-        return _MemHandle(self.tokens, key)
+        for pattern, cb in list(self._watchers):
+            if _key_matches(pattern, key):
+                cb(key, True)
+        return _MemToken(self, key)
+
+    def watch_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> Handle:
+        entry = (key, callback)
+        self._watchers.append(entry)
+        for token in list(self.tokens):
+            if _key_matches(key, token):
+                callback(token, True)
+        return _MemHandle(self._watchers, entry)
 
     def close(self) -> None:
         self._subs.clear()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from pydantic import Field
+
 from schemas.base import JobId, KeyChunk, Message
 
 
@@ -60,3 +62,4 @@ class JobStatus(Message):
     # On the terminal status of a job that moved: delivery -> first motion command, by part, in ms
     # (queue, detection, checks, journal, command, total), measured by the robot agent.
     latency_ms: dict[str, float] | None = None
+    attempt: int = Field(default=1, ge=1)  # 1, then 2, 3, ... for each operator retry of the delivery

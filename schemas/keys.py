@@ -52,3 +52,13 @@ def alive_key(cell_id: str, role: str, name: str) -> str:
 def operator_key(cell_id: str, action: str) -> str:
     """An operator action served by the robot agent as a queryable, e.g. `pickcell/cell-1/operator/clear-attention`."""
     return f"{ROOT}/{_chunk(cell_id, 'cell id')}/operator/{_chunk(action, 'operator action')}"
+
+
+def recent_jobs_key(cell_id: str) -> str:
+    """The robot agent's queryable of the recent jobs (the journal, newest first): `JobsRequest` -> `JobHistory`."""
+    return f"{ROOT}/{_chunk(cell_id, 'cell id')}/robot/jobs"
+
+
+def job_picture_key(cell_id: str) -> str:
+    """The robot agent's queryable of a job's picture: `PictureRequest` -> the JPEG bytes (no reply: none kept)."""
+    return f"{ROOT}/{_chunk(cell_id, 'cell id')}/robot/picture"

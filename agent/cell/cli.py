@@ -344,6 +344,28 @@ def soak(
                               workdir=workdir, base_host=base_host, fault_rate=fault_rate, kinds=kinds))
 
 
+# ----------------------------------------------------------------------------- operator view
+
+
+@app.command()
+def operator(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    listen: Annotated[str, typer.Option(help="HOST:PORT to serve on (loopback by default).")] = "127.0.0.1:8080",
+    token_file: Annotated[Path | None, typer.Option(
+        "--token-file", help="File holding the bearer token of the actions (default: one generated, printed once).")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+    certfile: Annotated[Path | None, typer.Option(help="HTTPS: the server's certificate (PEM).")] = None,
+    keyfile: Annotated[Path | None, typer.Option(help="HTTPS: the certificate's key (PEM).")] = None,
+) -> None:
+    """The operator view: a web page with the live preview, jobs and their pictures, robot state, alarms, actions."""
+    from agent.operator.server import run_operator
+
+    run_operator(config, connect=connect or [], listen=listen, token_file=token_file, tls_dir=tls, identity=identity,
+                 certfile=certfile, keyfile=keyfile)
+
+
 # ----------------------------------------------------------------------------- robot
 
 

@@ -31,9 +31,10 @@ ROLES: dict[str, str] = {
     "robot": ("publishes robot/** and jobs/**, serves the operator/** actions; reads amr/** and "
               "vision/detections, queries vision/latest"),
     "amr": "publishes amr/** (deliveries); reads jobs/** and robot/**, queries them",
-    "monitor": "reads everything of the cell, queries vision/latest; publishes nothing, no operator actions",
-    "operator": ("queries the operator/** actions the robot agent serves (clear-attention, ...) and reads "
-                 "what monitor reads; publishes nothing"),
+    "monitor": ("reads everything of the cell, queries vision/latest and the job history (robot/jobs, "
+                "robot/picture); publishes nothing, no operator actions"),
+    "operator": ("queries the operator/** actions the robot agent serves (clear-attention, pause, resume, retry, "
+                 "ack, unlock-protective-stop) and reads what monitor reads; publishes nothing"),
 }
 
 
@@ -129,6 +130,7 @@ def role_grants(role: str, cell_id: str) -> list[Grant]:
     if role == "vision":
         return _publish([f"{c}/vision/**"]) + _serve([f"{c}/vision/**"]) + _token(own_alive)
     operator = [f"{c}/operator/**"]  # operator actions: served by robot, asked by operator only
+    history = [f"{c}/robot/jobs", f"{c}/robot/picture"]  # read-only queries of the journal (the operator view)
     if role == "robot":
         mine = [f"{c}/robot/**", f"{c}/jobs/**"]
         return (_publish(mine) + _serve(mine + operator) + _subscribe([f"{c}/amr/**", f"{c}/vision/detections"])
@@ -138,9 +140,9 @@ def role_grants(role: str, cell_id: str) -> list[Grant]:
         return (_publish(mine) + _serve(mine) + _subscribe([f"{c}/jobs/**", f"{c}/robot/**"])
                 + _ask([f"{c}/jobs/**", f"{c}/robot/**"]) + _token(own_alive) + _watch(alive))
     if role == "monitor":
-        return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"]) + _watch(alive)
+        return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"] + history) + _watch(alive)
     if role == "operator":  # the monitor's reads, plus the operator actions (which move the arm's state)
-        return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"] + operator) + _watch(alive)
+        return _subscribe([f"{c}/**"]) + _ask([f"{c}/vision/latest"] + history + operator) + _watch(alive)
     raise ConfigError(f"unknown identity role {role!r}; known: {', '.join(ROLES)}")
 
 
