@@ -313,13 +313,17 @@ def sim(
     workdir: Annotated[Path | None, typer.Option(help="Keep configs, logs and journals here.")] = None,
     base_host: Annotated[str, typer.Option(help="Loopback address of the first cell's mock.")] = "127.0.0.1",
     preview_dir: Annotated[Path | None, typer.Option(help="Save the annotated preview stream here.")] = None,
+    operator: Annotated[str | None, typer.Option(
+        help="Run the operator view beside the cell on HOST:PORT (its URL is printed first).")] = None,
+    linger_s: Annotated[float, typer.Option(
+        "--linger-s", help="Keep the cell (and the view) up this many seconds after the last delivery.")] = 0.0,
 ) -> None:
     """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
     from agent.cell.sim import run_sim
 
     raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                              json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
-                             preview_dir=preview_dir))
+                             preview_dir=preview_dir, operator=operator, linger_s=linger_s))
 
 
 @app.command()

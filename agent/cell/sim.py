@@ -152,7 +152,8 @@ class Progress:
 class Simulation:
     def __init__(self, config_path: Path | None, *, deliveries: int, seed: int, cells: int,
                  connect: list[str], calibrate: bool = False, workdir: Path | None = None,
-                 base_host: str = "127.0.0.1", progress: bool = True, preview_dir: Path | None = None) -> None:
+                 base_host: str = "127.0.0.1", progress: bool = True, preview_dir: Path | None = None,
+                 operator: str | None = None) -> None:
         if deliveries < 0:
             raise ConfigError(f"--deliveries must be >= 0, got {deliveries}")
         if not 1 <= cells <= 200:
@@ -175,6 +176,12 @@ class Simulation:
         self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="pickcell-sim-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.preview_dir = preview_dir
+        if operator is not None and cells != 1:
+            raise ConfigError("--operator shows one cell: use it with --cells 1")
+        self.operator_listen = operator  # HOST:PORT of the operator view beside the cell, or None
+        self.operator: Child | None = None
+        self.operator_url: str | None = None
+        self.operator_token: str | None = None
         self.router: Child | None = None
         self.cells: list[Cell] = []
         self.bus: ZenohBus | None = None
@@ -236,6 +243,31 @@ class Simulation:
                                                          "--connect", self.endpoints[0]], cdir / "robot.log")
             cell.tracker = DeliveryTracker(self.bus, cell.cell_id,
                                            on_status=lambda st, c=cell.cell_id: self.progress.status(c, st))
+        if self.operator_listen is not None:
+            self.start_operator(self.cells[0])
+
+    def start_operator(self, cell: Cell, timeout_s: float = 30.0) -> None:
+        """`pickcell operator` beside the cell (its token in the workdir), once it serves."""
+        import secrets
+
+        from agent.operator.server import parse_listen
+
+        host, port = parse_listen(self.operator_listen or "")
+        if port_open(host, port):
+            raise ConfigError(f"--operator {self.operator_listen}: something already listens there")
+        token_file = self.workdir / "operator.token"
+        self.operator_token = secrets.token_urlsafe(24)
+        token_file.touch(mode=0o600)
+        token_file.write_text(self.operator_token + "\n")
+        self.operator = Child("operator", [*_cli(), "operator", "--config", str(cell.config_path), "--connect",
+                                           self.endpoints[0], "--listen", f"{host}:{port}", "--token-file",
+                                           str(token_file)], self.workdir / "operator.log")
+        deadline = time.monotonic() + timeout_s
+        while not port_open(host, port):
+            if not self.operator.alive() or time.monotonic() > deadline:
+                raise PickcellError(f"the operator view did not start: {self.operator.tail()}")
+            time.sleep(0.05)
+        self.operator_url = f"http://{host}:{port}/"
 
     def start_router(self, timeout_s: float = 15.0) -> None:
         """Start the embedded router on `self.endpoints[0]` (again, after `stop_router`) and wait for its port."""
@@ -284,6 +316,8 @@ class Simulation:
         print(f"{cell.cell_id}: hand-eye calibration: {last}", file=sys.stderr, flush=True)
 
     def stop(self) -> None:
+        if self.operator is not None:
+            self.operator.stop()
         # Robot agents first: their RTDE control clients must disconnect before the mocks go
         # (a 1.6.5 control client whose link dies may crash in its reconnect loop).
         for cell in self.cells:
@@ -420,9 +454,13 @@ def table(results: list[JobResult]) -> str:
 
 def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cells: int = 1,
             connect: list[str] | None = None, json_out: bool = False, calibrate: bool = False,
-            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None) -> int:
+            workdir: Path | None = None, base_host: str = "127.0.0.1", preview_dir: Path | None = None,
+            operator: str | None = None, linger_s: float = 0.0) -> int:
+    if linger_s < 0:
+        raise ConfigError(f"--linger-s must be >= 0, got {linger_s}")
     sim = Simulation(config_path, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
-                     calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir)
+                     calibrate=calibrate, workdir=workdir, base_host=base_host, preview_dir=preview_dir,
+                     operator=operator)
     stop_requested = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -432,7 +470,14 @@ def run_sim(config_path: Path | None, *, deliveries: int = 3, seed: int = 0, cel
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM,)}
     try:
         sim.start()
+        if sim.operator_url:
+            print(f"operator view: {sim.operator_url}", flush=True)  # first: a person (or a test) opens it now
+            print(f"operator view token (for the actions): {sim.operator_token}", file=sys.stderr, flush=True)
         results = sim.run()
+        if linger_s > 0:
+            print(f"pickcell sim: all deliveries done; the cell stays up {linger_s:g} s (--linger-s)",
+                  file=sys.stderr, flush=True)
+            time.sleep(linger_s)  # the cell and the view stay up for a person to look; ^C ends it
     except KeyboardInterrupt:
         print("pickcell sim: interrupted, stopping the cell", file=sys.stderr)
         results = [r for c in sim.cells for r in c.results]
