@@ -434,6 +434,21 @@ def bench_robot(
     raise typer.Exit(run_bench_robot(deliveries, config, json_out=json_out))
 
 
+@bench_app.command("operator")
+def bench_operator(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds per phase (idle, traffic, page).")] = 10.0,
+    rounds: Annotated[int, typer.Option(help="Rounds of the three phases.")] = 2,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+    browser: Annotated[bool, typer.Option(help="Also JobStatus -> page DOM in headless Chromium (dev extra).")] = False,
+) -> None:
+    """The operator view's CPU with 30 Hz detections and 2 Hz previews (vs idle), and JobStatus -> SSE latency."""
+    from agent.operator.bench import run_bench_operator
+
+    raise typer.Exit(run_bench_operator(config, duration_s=duration_s, rounds=rounds, json_out=json_out,
+                                        browser=browser))
+
+
 @bench_app.command("mock-ur")
 def bench_mock_ur(
     duration_s: Annotated[float, typer.Option("--duration-s", help="Measurement time.")] = 10.0,
