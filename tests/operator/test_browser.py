@@ -121,6 +121,8 @@ def test_a_job_appears_and_is_loaded_live_with_preview_and_picture(page, sim, sh
     page.evaluate("window.__sameDocument = true")  # gone if the page reloads
     d = Delivery(sim, 0)
     page.wait_for_selector(row(d.job_id), timeout=JOB_TIMEOUT_MS)
+    page.wait_for_function("document.querySelector('#preview').naturalWidth > 0", timeout=15_000)
+    page.screenshot(path=str(shots / "operator-1280-job.png"))  # the job running: the part in the preview
     page.wait_for_selector(f'{row(d.job_id)}[data-state="loaded"]', timeout=JOB_TIMEOUT_MS)
     assert d.join().status == "loaded"
     assert page.evaluate("window.__sameDocument") is True  # live updates, no reload
@@ -141,7 +143,8 @@ def test_a_job_appears_and_is_loaded_live_with_preview_and_picture(page, sim, sh
     page.keyboard.press("Escape")
 
     page.wait_for_function("document.querySelector('#s-count').textContent.startsWith('1/')")
-    page.screenshot(path=str(shots / "operator-1280.png"), full_page=False)
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(shots / "operator-1280.png"), full_page=True)
     page.set_viewport_size({"width": 768, "height": 1024})
     page.screenshot(path=str(shots / "operator-768.png"), full_page=True)
     # on the tablet nothing is wider than the screen

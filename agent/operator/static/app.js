@@ -242,7 +242,8 @@ function plot(points, hours) {
   for (let i = 0; i <= 3; i++) {
     const t = t0 + (now - t0) * i / 3;
     const fmt = now - t0 < 15 * 60e3 ? { hour: "2-digit", minute: "2-digit", second: "2-digit" } : { hour: "2-digit", minute: "2-digit" };
-    kids.push(Object.assign(mk("text", { x: Math.min(x(t), W - 56), y: H - 4 }), { textContent: new Date(t).toLocaleTimeString([], fmt) }));
+    const anchor = i === 0 ? "start" : i === 3 ? "end" : "middle";
+    kids.push(Object.assign(mk("text", { x: x(t), y: H - 4, "text-anchor": anchor }), { textContent: new Date(t).toLocaleTimeString([], fmt) }));
   }
   if (points.length > 1) kids.push(mk("polyline", { class: "line", points: points.map((p) => `${x(p[0])},${y(p[1])}`).join(" ") }));
   for (const p of points) kids.push(mk("circle", { class: `pt ${p[2]}`, cx: x(p[0]), cy: y(p[1]), r: 3.5 }));
