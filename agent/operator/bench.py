@@ -19,6 +19,7 @@ when each row appears in the page's DOM (a MutationObserver; both clocks are thi
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import subprocess
 import sys
@@ -28,7 +29,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agent.cell.bench_e2e import _cpu_s, _wait_port
 from schemas import keys
 from schemas.base import now_ns
 from schemas.bus import ZenohBus, zenoh_config_json
@@ -40,6 +40,22 @@ from schemas.resources import example_config
 from schemas.robot import RobotState
 from schemas.stats import percentile
 from schemas.vision import Detection, DetectionFrame, PixelBox
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, in seconds (/proc/<pid>/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not port_open("127.0.0.1", port):
+        if proc.poll() is not None:
+            raise PickcellError(f"{' '.join(map(str, proc.args[-6:]))}: exited early with code {proc.returncode}")
+        if time.monotonic() > deadline:
+            raise PickcellError(f"port {port} did not open within {timeout_s} s")
+        time.sleep(0.05)
 
 
 def _preview_jpeg(width: int, height: int) -> bytes:

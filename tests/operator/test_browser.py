@@ -182,7 +182,9 @@ def test_pause_holds_the_next_delivery_queued_until_resume(page, sim, shots):
         page.wait_for_timeout(250)
     assert set(states) == {"queued"}, states
     assert len(mock.events(types=["motion"])) == moves_before
-    page.screenshot(path=str(shots / "operator-paused.png"))
+    page.wait_for_function("[...document.querySelectorAll('#detections td')].some(td => td.textContent === 'yes')")
+    page.wait_for_timeout(1200)  # two more 2 Hz previews in the MJPEG <img> before the picture is taken
+    page.screenshot(path=str(shots / "operator-paused.png"), full_page=True)
 
     page.click("#btn-resume")
     page.wait_for_selector("#chip-intake.ok")

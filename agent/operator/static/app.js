@@ -229,14 +229,16 @@ function plot(points, hours) {
   const mk = (tag, attrs) => { const e = document.createElementNS(ns, tag); for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v); return e; };
   const now = Date.now();
   const t0 = points.length ? Math.max(now - hours * 3600e3, Math.min(...points.map((p) => p[0])) - 30e3) : now - 3600e3;
-  const ymax = Math.max(1, ...points.map((p) => p[1])) * 1.15;
+  const raw = Math.max(1, ...points.map((p) => p[1])) * 1.1;
+  const step = [0.25, 0.5, 1, 2, 5, 10, 20, 30, 60, 120, 300].find((s) => s * 4 >= raw) || Math.ceil(raw / 4);
+  const ymax = step * 4;
   const x = (t) => L + (W - L - R) * (t - t0) / Math.max(1, now - t0);
   const y = (v) => H - B - (H - B - T) * v / ymax;
   const kids = [];
   for (let i = 0; i <= 4; i++) {
     const v = ymax * i / 4;
     kids.push(mk("line", { class: "grid", x1: L, x2: W - R, y1: y(v), y2: y(v) }));
-    kids.push(Object.assign(mk("text", { x: 2, y: y(v) + 3 }), { textContent: `${v.toFixed(0)} s` }));
+    kids.push(Object.assign(mk("text", { x: 2, y: y(v) + 3 }), { textContent: `${step < 1 ? v.toFixed(2) : v.toFixed(0)} s` }));
   }
   kids.push(mk("line", { class: "axis", x1: L, x2: W - R, y1: H - B, y2: H - B }));
   for (let i = 0; i <= 3; i++) {
