@@ -58,7 +58,9 @@ from schemas.operator import (
 log = logging.getLogger(__name__)
 
 PAUSED_FLAG = "paused"
-UNLOCK_CONFIRM_S = 1.0  # how long the unlock waits for the controller to report the stop gone
+# How long the unlock looks for the controller to report the stop gone (a few RTDE cycles; it runs
+# in a Zenoh callback, so it stays short, and the arm is stopped meanwhile).
+UNLOCK_CONFIRM_S = 0.5
 
 
 class PauseGate:
@@ -190,7 +192,7 @@ class OperatorActions:
             if self.clock.monotonic_s() > deadline_s:
                 return False, ("the controller still reports the protective stop (it refuses an unlock within "
                                "5 s of the stop): inspect the cause, then try again")
-            time.sleep(0.05)
+            time.sleep(0.02)
 
     # -- history
 

@@ -43,9 +43,9 @@ def calibration_of(cfg: CellConfig) -> dict[str, Any]:
 
 class CellView:
     def __init__(self, cfg: CellConfig, *, config_path: Path | None = None, emit: Emit = lambda k, d: None,
-                 now_ns: Callable[[], int] = time.time_ns) -> None:
+                 now_ns: Callable[[], int] = time.time_ns, on_new_job: Callable[[], None] = lambda: None) -> None:
         self.cfg, self.cell_id, self.config_path = cfg, cfg.cell.id, config_path
-        self.emit, self.now_ns = emit, now_ns
+        self.emit, self.now_ns, self.on_new_job = emit, now_ns, on_new_job  # on_new_job: ask the journal (label)
         self._lock = threading.Lock()
         self.started_ns = now_ns()
         self.robot: RobotState | None = None
@@ -123,6 +123,8 @@ class CellView:
         self.emit("job", out)
         if st.state.terminal or new:
             self.emit("stats", self.stats())
+        if new:
+            self.on_new_job()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")  # pickcell/{cell}/alive/{role}/{name}
@@ -139,13 +141,17 @@ class CellView:
         if hist.cell_id != self.cell_id:
             return 0
         merged = 0
+        touched: list[dict[str, Any]] = []  # rows the view had, with what the journal adds (label, ...)
         with self._lock:
             for e in hist.jobs:
                 row = self.jobs.get(e.job_id)
                 if row is not None and (row["attempt"], row["stamp_ns"]) >= (e.attempt, e.updated_ns):
+                    before = (row["label"], row["created_ns"], row["has_picture"])
                     row["label"] = row["label"] or e.label
                     row["created_ns"] = min(row["created_ns"], e.created_ns)
                     row["has_picture"] = row["has_picture"] or e.picture
+                    if (row["label"], row["created_ns"], row["has_picture"]) != before:
+                        touched.append(self.public_job(row))
                     continue
                 self.jobs[e.job_id] = {"job_id": e.job_id, "delivery_id": e.delivery_id, "label": e.label,
                                        "state": e.state.value, "step": e.step, "reason": e.reason,
@@ -155,8 +161,11 @@ class CellView:
             self._trim()
             self.history_loaded = True
             self.paused = hist.paused if self.robot is None else self.paused
-        self.emit("jobs", self.job_list())
-        self.emit("stats", self.stats())
+        if merged:
+            self.emit("jobs", self.job_list())
+            self.emit("stats", self.stats())
+        for out in touched:
+            self.emit("job", out)
         return merged
 
     # ------------------------------------------------------------------ time

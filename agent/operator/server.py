@@ -82,7 +82,8 @@ class OperatorView:
 
         self.cfg, self.bus = cfg, bus
         self.hub = EventHub()
-        self.view = CellView(cfg, config_path=config_path, emit=self.hub.publish)
+        self.view = CellView(cfg, config_path=config_path, emit=self.hub.publish,
+                             on_new_job=lambda: self.history.again())
         self.link = RobotLink(bus, cfg.cell.id, max_picture_bytes=cfg.limits.preview_bytes,
                               max_reply_bytes=cfg.limits.query_bytes)
         self._stop = threading.Event()

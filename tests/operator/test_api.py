@@ -109,6 +109,8 @@ def test_api_shapes_follow_the_bus(tmp_path):
         v.robot.wait_terminal("d1")
         wait_for(lambda: c.get("/api/jobs").json() and c.get("/api/jobs").json()[0]["state"] == "loaded", 3,
                  what="the job loaded in the view")
+        # the label is not on JobStatus: the view asks the journal when it sees a new job
+        wait_for(lambda: c.get("/api/jobs").json()[0]["label"] == "red-puck", 5, what="the label from the journal")
         (job,) = c.get("/api/jobs").json()
         assert set(job) >= {"job_id", "delivery_id", "state", "step", "reason", "cycle_s", "stamp_ns", "attempt",
                             "picture"}

@@ -168,7 +168,8 @@ function jobRow(j) {
   const attempt = j.attempt > 1 ? el("span", { class: "muted", text: ` · attempt ${j.attempt}` }) : null;
   return el("tr", { id: `job-${j.job_id}`, "data-state": j.state, "data-job": j.job_id },
     el("td", {}, pic),
-    el("td", {}, el("span", { class: "mono", text: j.delivery_id }), attempt),
+    el("td", {}, el("span", { class: "mono", text: j.delivery_id }), attempt,
+      j.label ? el("div", { class: "muted", text: j.label }) : null),
     el("td", {}, el("span", { class: `state ${j.state}`, text: j.state })),
     el("td", { text: j.step || "" }),
     el("td", { class: "num", text: j.cycle_s != null ? `${j.cycle_s.toFixed(1)} s` : "" }),
