@@ -4,6 +4,8 @@ with deploy/make-certs.sh certificates — and by the operator view itself."""
 
 from __future__ import annotations
 
+import subprocess
+
 import pytest
 from fastapi.testclient import TestClient
 
@@ -103,3 +105,37 @@ def test_a_view_with_the_monitor_identity_cannot_pause(robot_agent, certs, ident
         finally:
             ov.stop()
     assert agent.pause.paused is paused
+
+
+def test_operator_command_over_mutual_tls_serving_https(robot_agent, certs, tmp_path):
+    """`pickcell operator --tls DIR --identity operator --certfile F --keyfile F`: the whole command,
+    a Zenoh client with its certificate behind the ACL, serving HTTPS (the router's certificate,
+    SAN 127.0.0.1, signed by the cell's CA); a pause with the token pauses the real agent."""
+    import httpx
+
+    from tests.conftest import REPO, free_port, pickcell_cmd, port_open, stop_process
+
+    agent, endpoint, _, _ = robot_agent
+    d = certs["cell1"]
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f'[cell]\nid = "{CELL}"\n[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\n')
+    (tmp_path / "token").write_text(TOKEN + "\n")
+    port = free_port()
+    proc = subprocess.Popen([*pickcell_cmd(), "operator", "--config", str(cfg), "--tls", str(d), "--identity", "operator",
+                             "--listen", f"127.0.0.1:{port}", "--token-file", str(tmp_path / "token"),
+                             "--certfile", str(d / "router.pem"), "--keyfile", str(d / "router.key")],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: port_open("127.0.0.1", port) or proc.poll() is not None, 30, what="the view's port")
+        assert proc.poll() is None, proc.stderr.read()
+        with httpx.Client(base_url=f"https://127.0.0.1:{port}", verify=str(d / "ca.pem"), timeout=10) as http:
+            wait_for(lambda: http.get("/api/cell").json()["agents"]["robot"], 15, what="the robot agent's token")
+            assert http.post("/api/actions/pause").status_code == 401
+            r = wait_for(lambda: (r := http.post("/api/actions/pause", headers={"Authorization": f"Bearer {TOKEN}"}))
+                         .status_code == 200 and r, 15, what="the pause through the view")
+            assert r.json()["paused"] is True and agent.pause.paused
+        with pytest.raises(httpx.TransportError):  # HTTPS only: a plain-HTTP request gets no page
+            httpx.get(f"http://127.0.0.1:{port}/api/cell", timeout=5).raise_for_status()
+    finally:
+        stop_process(proc)
+    assert "Traceback" not in (proc.stderr.read() or "")
