@@ -68,7 +68,7 @@ class Subscriber:
     async def events(self) -> AsyncIterator[tuple[str, str]]:
         while True:
             item = await self.queue.get()
-            if item is CLOSE or item == CLOSE:
+            if item == CLOSE:
                 return
             yield item
 

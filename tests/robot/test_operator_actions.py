@@ -151,8 +151,10 @@ def test_ack_and_malformed_or_foreign_requests(tmp_path):
         assert not ask(rig, ACK).ok
         reply = ask(rig, PAUSE, cell="cell-9")
         assert not reply.ok and "cell-9" in reply.detail and not rig.agent.pause.paused
-        (bad,) = [r for r in [rig.agent.operator.act(PAUSE, lambda req: (True, ""), b"{not json")]]
-        assert not bad.ok and "malformed OperatorRequest" in bad.detail
+        bad = rig.bus.query_bytes(keys.operator_key(CELL, PAUSE))  # no payload: refused, with a reply
+        assert bad == []  # a model reply, not bytes
+        (reply,) = rig.bus.query(keys.operator_key(CELL, PAUSE), OperatorReply)
+        assert not reply.ok and "malformed OperatorRequest" in reply.detail and not rig.agent.pause.paused
 
 
 def test_history_and_pictures_answer_from_the_journal(tmp_path):
