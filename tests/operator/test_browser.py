@@ -44,7 +44,15 @@ def shots(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    s = Simulation(FAST_CONFIG, deliveries=0, seed=11, cells=1, connect=[], base_host=HOST, progress=False,
+    # The fast cell, with the controller watchdog at 1 Hz as `pickcell sim --cells K` sets it on an
+    # oversubscribed machine: this module runs a whole cell and a browser beside other test workers.
+    import tomlkit
+
+    doc = tomlkit.parse(FAST_CONFIG.read_text())
+    doc["robot"]["watchdog_min_hz"] = 1.0
+    config = tmp_path_factory.mktemp("config") / "cell.toml"
+    config.write_text(tomlkit.dumps(doc))
+    s = Simulation(config, deliveries=0, seed=11, cells=1, connect=[], base_host=HOST, progress=False,
                    workdir=tmp_path_factory.mktemp("sim"), operator=f"{HOST}:{free_port()}")
     try:
         s.start()
@@ -174,14 +182,13 @@ def test_pause_holds_the_next_delivery_queued_until_resume(page, sim, shots):
     page.wait_for_selector(f'{row(d.job_id)}[data-state="queued"]', timeout=30_000)
     # Held: over 3 s (many worker ticks and RobotStates) it stays queued and the arm does not move.
     mock = sim.cells[0].mock.control
-    since = time.monotonic()
-    moves_before = len(mock.events(types=["motion"]))
+    since = time.monotonic()  # the mock stamps its events on this host's monotonic clock
     states = []
     while time.monotonic() - since < 3.0:
         states.append(page.get_attribute(row(d.job_id), "data-state"))
         page.wait_for_timeout(250)
     assert set(states) == {"queued"}, states
-    assert len(mock.events(types=["motion"])) == moves_before
+    assert mock.events(since=since, types=["move_start"]) == []
     page.wait_for_function("[...document.querySelectorAll('#detections td')].some(td => td.textContent === 'yes')")
     page.wait_for_timeout(1200)  # two more 2 Hz previews in the MJPEG <img> before the picture is taken
     page.screenshot(path=str(shots / "operator-paused.png"), full_page=True)
@@ -190,6 +197,7 @@ def test_pause_holds_the_next_delivery_queued_until_resume(page, sim, shots):
     page.wait_for_selector("#chip-intake.ok")
     page.wait_for_selector(f'{row(d.job_id)}[data-state="loaded"]', timeout=JOB_TIMEOUT_MS)
     assert d.join().status == "loaded"
+    assert mock.events(since=since, types=["move_start"])  # the same look sees the moves after the resume
     log = (sim.workdir / "operator.log").read_text()
     assert "operator test-operator: pause -> ok" in log and "operator test-operator: resume -> ok" in log
 
