@@ -319,7 +319,8 @@ class Simulation:
     def kill_children(self) -> None:
         """SIGKILL every process this simulation started (the StopWatchdog's last resort): signals
         only, no Zenoh and no locks, so it works whatever a hung stop holds."""
-        procs = [self.router.proc if self.router is not None else None]
+        procs = [self.router.proc if self.router is not None else None,
+                 self.operator.proc if self.operator is not None else None]
         for cell in self.cells:
             procs += [cell.robot.proc if cell.robot is not None else None,
                       cell.vision.proc if cell.vision is not None else None,
