@@ -333,13 +333,18 @@ def sim(
         "--mqtt", help="With --amr: the broker, mqtt://HOST:PORT (default: start Mosquitto on a free loopback port).")] = None,
     record: Annotated[Path | None, typer.Option(
         "--record", help="Record every cell to DIR/<cell_id>.mcap (and snapshot its failed jobs).")] = None,
+    operator: Annotated[str | None, typer.Option(
+        help="Run the operator view beside the cell on HOST:PORT (its URL is printed first).")] = None,
+    linger_s: Annotated[float, typer.Option(
+        "--linger-s", help="Keep the cell (and the view) up this many seconds after the last delivery.")] = 0.0,
 ) -> None:
     """Run the whole simulated cell: router, mock UR, vision and robot agents, mobile-robot deliveries."""
     from agent.cell.sim import run_sim
 
     raise typer.Exit(run_sim(config, deliveries=deliveries, seed=seed, cells=cells, connect=connect or [],
                              json_out=json_out, calibrate=calibrate, workdir=workdir, base_host=base_host,
-                             preview_dir=preview_dir, amr=amr, mqtt=mqtt, record_dir=record))
+                             preview_dir=preview_dir, amr=amr, mqtt=mqtt, record_dir=record, operator=operator,
+                             linger_s=linger_s))
 
 
 @app.command()
@@ -420,6 +425,26 @@ def ros2_cmd(
     from agent.ros2.bridge import run_ros2
 
     raise typer.Exit(run_ros2(config, connect=connect or [], domain_id=domain_id, tls_dir=tls, identity=identity))
+# ----------------------------------------------------------------------------- operator view
+
+
+@app.command()
+def operator(
+    config: ConfigOpt = None,
+    connect: ConnectOpt = None,
+    listen: Annotated[str, typer.Option(help="HOST:PORT to serve on (loopback by default).")] = "127.0.0.1:8080",
+    token_file: Annotated[Path | None, typer.Option(
+        "--token-file", help="File holding the bearer token of the actions (default: one generated, printed once).")] = None,
+    tls: TlsDirOpt = None,
+    identity: IdentityOpt = None,
+    certfile: Annotated[Path | None, typer.Option(help="HTTPS: the server's certificate (PEM).")] = None,
+    keyfile: Annotated[Path | None, typer.Option(help="HTTPS: the certificate's key (PEM).")] = None,
+) -> None:
+    """The operator view: a web page with the live preview, jobs and their pictures, robot state, alarms, actions."""
+    from agent.operator.server import run_operator
+
+    run_operator(config, connect=connect or [], listen=listen, token_file=token_file, tls_dir=tls, identity=identity,
+                 certfile=certfile, keyfile=keyfile)
 
 
 # ----------------------------------------------------------------------------- robot
@@ -497,6 +522,21 @@ def bench_robot(
     from robot.bench import run_bench_robot
 
     raise typer.Exit(run_bench_robot(deliveries, config, json_out=json_out))
+
+
+@bench_app.command("operator")
+def bench_operator(
+    config: ConfigOpt = None,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Seconds per phase (idle, traffic, page).")] = 10.0,
+    rounds: Annotated[int, typer.Option(help="Rounds of the three phases.")] = 2,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON line.")] = False,
+    browser: Annotated[bool, typer.Option(help="Also JobStatus -> page DOM in headless Chromium (dev extra).")] = False,
+) -> None:
+    """The operator view's CPU with 30 Hz detections and 2 Hz previews (vs idle), and JobStatus -> SSE latency."""
+    from agent.operator.bench import run_bench_operator
+
+    raise typer.Exit(run_bench_operator(config, duration_s=duration_s, rounds=rounds, json_out=json_out,
+                                        browser=browser))
 
 
 @bench_app.command("mock-ur")

@@ -63,7 +63,7 @@ class Tap:
         for k, tk in zip(self.key_exprs, token_keys(self.key_exprs), strict=True):
             try:
                 self._handles.append(self.bus.subscribe_keyed(k, self._sample, max_bytes=self.max_bytes))
-                self._handles.append(self.bus.subscribe_liveliness(tk, self._token))
+                self._handles.append(self.bus.watch_liveliness(tk, self._token))
             except BusError:
                 raise
             except Exception as e:  # zenoh refuses a malformed key expression

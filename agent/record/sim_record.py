@@ -30,7 +30,7 @@ def start_recorders(sim: Any) -> None:
             (ready.add if alive else ready.discard)(key)
             cond.notify_all()
 
-    handle = sim.bus.subscribe_liveliness(f"{keys.ROOT}/*/alive/record/**", on_token)
+    handle = sim.bus.watch_liveliness(f"{keys.ROOT}/*/alive/record/**", on_token)
     try:
         for cell in sim.cells:
             out = sim.record_dir / f"{cell.cell_id}.mcap"

@@ -33,7 +33,7 @@ def start_recorder(endpoint: str, out, *extra: str) -> subprocess.Popen:
 
 def wait_recording(bus: ZenohBus, proc: subprocess.Popen) -> None:
     seen = threading.Event()
-    h = bus.subscribe_liveliness(keys.alive_key(CELL, "record", "mcap"), lambda k, alive: alive and seen.set())
+    h = bus.watch_liveliness(keys.alive_key(CELL, "record", "mcap"), lambda k, alive: alive and seen.set())
     try:
         wait_for(lambda: seen.is_set() or proc.poll() is not None, 30, what="the recorder's token")
         assert proc.poll() is None, proc.stderr.read().decode()

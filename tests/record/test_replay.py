@@ -54,7 +54,7 @@ def test_replay_into_a_fresh_cell_keeps_count_and_spacing(router_endpoint, tmp_p
             ZenohBus(zenoh_config_json(connect=[router_endpoint])) as pub:
         counter = Counter(sub, "pickcell/cell-9/**")
         tokens: list[tuple[str, bool]] = []
-        lh = sub.subscribe_liveliness("pickcell/cell-9/alive/**", lambda k, a: tokens.append((k, a)))
+        lh = sub.watch_liveliness("pickcell/cell-9/alive/**", lambda k, a: tokens.append((k, a)))
         wait_for(lambda: (pub.publish_bytes("pickcell/cell-9/sync", b"{}", encoding="application/json")
                           or counter.of("/sync")), 10, interval_s=0.05, what="the subscriber's route")
         n = Replayer(pub, rec, rate=rate, cell_id="cell-9").run()
