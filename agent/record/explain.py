@@ -96,12 +96,18 @@ class Verdict:
     recording_ended: bool
 
 
-def decide(cfg: CellConfig, t: Traffic, label: str | None, min_stamp_ns: int, start_ns: int) -> Verdict:
-    """What the agent's detection wait (`DetectionSource.wait_pick`) decides over the recorded frames."""
+def decide(cfg: CellConfig, t: Traffic, label: str | None, min_stamp_ns: int, start_ns: int,
+           decided_ns: int | None = None) -> Verdict:
+    """What the agent's detection wait (`DetectionSource.wait_pick`) decides over the recorded frames.
+
+    The wait runs `detection_timeout_s` from `start_ns` (the delivery's arrival, or the end of the job
+    before it); the agent itself may start it later (its controller checks come first), so when the
+    recording holds the moment it decided (`decided_ns`: its picking or final status) the wait is
+    taken to last at least until then."""
     now = [start_ns]
     clock = Clock(monotonic_s=lambda: now[0] / 1e9, wall_ns=lambda: now[0])
     source = DetectionSource(cfg, None, collections.Counter(), clock, None)  # type: ignore[arg-type]
-    deadline_ns = start_ns + int(cfg.pick.detection_timeout_s * 1e9)
+    deadline_ns = max(start_ns + int(cfg.pick.detection_timeout_s * 1e9), decided_ns or 0)
     state_times = [ns for ns, _ in t.states]
     frame_times = [ns for ns, _ in t.frames]
     i0 = bisect.bisect_right(frame_times, start_ns) - 1  # the slot: the newest frame when the job starts
@@ -193,9 +199,17 @@ def explain_delivery(cfg: CellConfig, t: Traffic, arrival_ns: int, ev: DeliveryE
                 f"  recorded: {last.state.value}" + (f": {last.reason}" if last.reason else ""),
                 "  not decided again: the delivery's stamp and the frames the agent had then are not in the recording"]
     min_stamp_ns = ev.stamp_ns - int(cfg.pick.detection_lead_s * 1e9)
-    v = decide(cfg, t, ev.label, min_stamp_ns, start_ns)
+    decided = next((ns for ns, s in statuses if s.state.value == "picking" or s.state.terminal), None)
+    v = decide(cfg, t, ev.label, min_stamp_ns, start_ns, decided)
     lines.append(f"  the agent's checks over the recorded frames (robot.checks.check_pick), from "
                  f"+{(start_ns - arrival_ns) / 1e9:.2f} s for up to detection_timeout_s {cfg.pick.detection_timeout_s:.1f}:")
+    if decided is not None:
+        lines.append(f"    the agent's own decision is recorded at +{(decided - arrival_ns) / 1e9:.2f} s")
+    lags = [ns - f.stamp_ns for ns, f in t.frames if start_ns <= ns <= v.check_ns]
+    if lags:
+        lags.sort()
+        lines.append(f"    frames reached the recorder {lags[len(lags) // 2] / 1e6:.1f} ms after their stamp "
+                     f"(median; max {lags[-1] / 1e6:.1f} ms)")
     lines.append(f"    frames considered: {v.considered}"
                  + (f"; refused before the checks: {dict(v.refused_early)}" if v.refused_early else ""))
     for reason, n in v.reasons.most_common(4):

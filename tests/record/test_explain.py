@@ -87,3 +87,13 @@ def test_a_delivery_before_the_window_is_not_decided_again(tmp_path):
     out = explain(tmp_path, es)
     assert "delivery d0 (job-d0): its DeliveryEvent is before the recording's window" in out
     assert "recorded: failed: protective stop during descend" in out and "decision:" not in out
+
+
+def test_the_wait_lasts_until_the_agents_recorded_decision(tmp_path):
+    """The agent starts its detection wait after its controller checks: a pick it made 11.5 s after the
+    delivery arrived is found again (not a timeout at 10 s), and the decision time is shown."""
+    es = cell_traffic(lambda i: detection(settled=i >= 30 * 12), seconds=14.0)
+    es.append(status("cell-1", "d1", T0_NS + int(12.5 * S), JobState.PICKING))
+    out = explain(tmp_path, es)
+    assert "the agent's own decision is recorded at +11.50 s" in out
+    assert "decision: PICK red-puck (frame seq 360," in out
