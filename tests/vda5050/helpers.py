@@ -69,6 +69,20 @@ def action_state(action_id: str, status: str, *, result: str | None = None, acti
                        result_description=result)
 
 
+def relaxed_fast_config(directory: Path) -> Path:
+    """The fast test cell with the controller watchdog at 1 Hz, as `pickcell sim --cells K` sets it on an
+    oversubscribed machine: these tests run a whole cell beside other test workers."""
+    import tomlkit
+
+    from tests.conftest import FAST_CONFIG
+
+    doc = tomlkit.parse(FAST_CONFIG.read_text())
+    doc["robot"]["watchdog_min_hz"] = 1.0
+    path = directory / "cell.toml"
+    path.write_text(tomlkit.dumps(doc))
+    return path
+
+
 class ScriptedVehicle:
     """Publishes the order (as master control) and the states a test scripts, on a real broker."""
 

@@ -25,7 +25,7 @@ from schemas import keys
 from schemas.bus import ZenohBus, zenoh_config_json
 from schemas.cell import DeliveryEvent, JobState, JobStatus
 from schemas.config import parse_config
-from tests.conftest import FAST_CONFIG, wait_for
+from tests.conftest import wait_for
 from tests.vda5050.helpers import (
     STATION,
     ScriptedVehicle,
@@ -33,6 +33,7 @@ from tests.vda5050.helpers import (
     action_state,
     drop,
     drop_order,
+    relaxed_fast_config,
 )
 
 pytestmark = pytest.mark.integration
@@ -101,7 +102,8 @@ class Cell:
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory, broker):
-    sim = Simulation(FAST_CONFIG, deliveries=0, seed=13, cells=1, connect=[], workdir=tmp_path_factory.mktemp("sim"),
+    config = relaxed_fast_config(tmp_path_factory.mktemp("config"))
+    sim = Simulation(config, deliveries=0, seed=13, cells=1, connect=[], workdir=tmp_path_factory.mktemp("sim"),
                      base_host=HOST, progress=False)
     c = None
     try:

@@ -7,15 +7,16 @@ import subprocess
 
 import pytest
 
-from tests.conftest import FAST_CONFIG, REPO, pickcell_cmd
-from tests.vda5050.helpers import needs_mosquitto
+from tests.conftest import REPO, pickcell_cmd
+from tests.vda5050.helpers import needs_mosquitto, relaxed_fast_config
 
 pytestmark = pytest.mark.integration
 
 
 @needs_mosquitto
 def test_sim_amr_vda5050_loads_every_delivery(tmp_path):
-    r = subprocess.run([*pickcell_cmd(), "sim", "--config", str(FAST_CONFIG), "--amr", "vda5050", "--deliveries", "2",
+    config = relaxed_fast_config(tmp_path)
+    r = subprocess.run([*pickcell_cmd(), "sim", "--config", str(config), "--amr", "vda5050", "--deliveries", "2",
                         "--json", "--base-host", "127.0.13.2", "--workdir", str(tmp_path)],
                        cwd=REPO, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
