@@ -1,6 +1,7 @@
 """Every check before a job's first motion, as pure functions (no I/O, no clock of their own).
 
-`check_pick` is the one check of a detection: the frame, the detection chosen in it, its
+`check_pick` is the one check of a detection: the frame, the detection chosen in it (`robot.grasp`:
+clear of its neighbours, closing across its narrow side), its
 confidence, settling and age, the hand-eye gate, the grasp plan (finite, in the pick zone). It
 returns the `Pick` to make or the `Refusal` that says why not, and whether waiting for a newer
 frame could help (`final` = no). `arm_problem` and `target_problem` judge what the controller
@@ -14,8 +15,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from robot.arm import Readiness
+from robot.grasp import NoGrasp, choose_grasp
 from robot.motion import finite, fmt_pose
-from robot.planner import GraspPlan, in_zone, plan_grasp, select_detection
+from robot.planner import GraspPlan, in_zone, plan_grasp
 from schemas.config import CellConfig
 from schemas.vision import Detection, DetectionFrame
 
@@ -41,9 +43,12 @@ def check_pick(frame: DetectionFrame | None, label: str | None, min_stamp_ns: in
         return Refusal(f"no detection of {what}", False)
     if frame.stamp_ns < min_stamp_ns:
         return Refusal(f"no detection of {what} newer than the delivery", False)
-    det = select_detection(frame, label)
-    if det is None:
+    choice = choose_grasp(frame, label, cfg, tcp_pose)  # clear of neighbours, across the narrow side
+    if choice is None:
         return Refusal(f"no detection of {what}", False)
+    if isinstance(choice, NoGrasp):
+        return Refusal(choice.reason, choice.final)
+    det = choice.detection
     if det.confidence < pick.min_confidence:
         return Refusal(f"low confidence: {det.confidence:.2f} < min_confidence {pick.min_confidence:.2f}", False)
     if not det.settled:
@@ -56,7 +61,7 @@ def check_pick(frame: DetectionFrame | None, label: str | None, min_stamp_ns: in
     if frame.frame_id == "camera" and he.calibration_status == "failed":
         return Refusal(f"hand-eye calibration {he.calibration_id or '?'} failed its gate: not picking", True)
     try:
-        plan = plan_grasp(det, frame, cfg, tcp_pose)
+        plan = plan_grasp(det, frame, cfg, tcp_pose, closing_yaw_rad=choice.closing_yaw_rad)
     except ValueError as e:  # unknown object, a vertical width axis, a non-finite result
         return Refusal(str(e), True)
     reason = plan_problem(plan, cfg)

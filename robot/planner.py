@@ -106,8 +106,12 @@ def select_detection(frame: DetectionFrame, label: str | None) -> Detection | No
 
 
 def plan_grasp(det: Detection, frame: DetectionFrame, cfg: CellConfig,
-               current_tcp_pose: Sequence[float]) -> GraspPlan:
-    """Grasp and approach poses for a detection; raises ValueError for an unknown label or frame."""
+               current_tcp_pose: Sequence[float], closing_yaw_rad: float | None = None) -> GraspPlan:
+    """Grasp and approach poses for a detection; raises ValueError for an unknown label or frame.
+
+    `closing_yaw_rad` (`robot.grasp.choose_grasp`): the gripper's closing direction in the
+    detection's frame (across the part's narrow side), turned into the base frame as a direction;
+    None: along the part's width axis, or the wrist's yaw kept for a cylinder."""
     if not all(math.isfinite(float(v)) for v in (*det.position_m, det.yaw_rad)):
         raise ValueError(f"non-finite detection (position_m {list(det.position_m)}, yaw_rad {det.yaw_rad}): "
                          "refusing to plan a motion from it")
@@ -116,7 +120,12 @@ def plan_grasp(det: Detection, frame: DetectionFrame, cfg: CellConfig,
     except KeyError:
         raise ValueError(f"unknown object {det.label!r}: not among the configured objects") from None
     p_base_m, part_yaw = detection_to_base(det, frame.frame_id, cfg.handeye)
-    tool_yaw = grasp_tool_yaw_rad(part_yaw, wrist_yaw_rad(current_tcp_pose), spec.resolved_shape)
+    if closing_yaw_rad is None:
+        tool_yaw = grasp_tool_yaw_rad(part_yaw, wrist_yaw_rad(current_tcp_pose), spec.resolved_shape)
+    else:
+        closing = det.model_copy(update={"yaw_rad": float(closing_yaw_rad)})
+        _, closing_base = detection_to_base(closing, frame.frame_id, cfg.handeye)
+        tool_yaw = grasp_tool_yaw_rad(closing_base, wrist_yaw_rad(current_tcp_pose), "box")  # a line: π-periodic
     p_grasp = p_base_m - np.array([0.0, 0.0, cfg.pick.grasp_depth_m])
     grasp_pose = tool_down_pose(p_grasp, tool_yaw)
     approach_pose = offset_pose_z(grasp_pose, cfg.pick.approach_height_m)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from robot.mock_ur.events import Emit
+from robot.mock_ur.grasp import grasp_problem
 from schemas import frames as F
 from schemas.config import GripperConfig, MillConfig, MockConfig
 
@@ -190,6 +191,11 @@ class World:
                 if self.gripper_empty_count > 0:
                     self.gripper_empty_count -= 1
                 self.emit("fault", name="gripper_empty", part_id=part.part_id)
+                part = None
+            why = None if part is None else grasp_problem(part.T_base_part, part.size_m, T_base_tcp,
+                                                          self.gripper_cfg.max_opening_m)
+            if why is not None:  # across the part's long side, or a part wider than the jaws: it slips
+                self.emit("fault", name="grasp_failed", part_id=part.part_id, reason=why)
                 part = None
             if part is not None:
                 part.location = "gripper"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -210,3 +212,25 @@ def test_part_handed_to_the_gripper_hangs_from_the_flange(arm):
 
     with pytest.raises(ArmError, match="bit must be 0..17"):
         mock.control.set_output(40, True)
+
+
+def test_gripper_closing_along_a_bar_slips_and_across_it_holds(arm):
+    """The mock's orientation check through the real clients: a wrong grasp fails in simulation."""
+    from schemas import frames as F
+
+    mock, r, c, io = arm
+    mock.control.place_part("bar", "bar", [0.35, 0.0, 0.01, 0.0, 0.0, 0.0], width_m=0.06, depth_m=0.02,
+                            thickness_m=0.01)
+    assert c.moveL([0.35, 0.0, 0.01, *TOOL_DOWN], 0.25, 1.2)  # closing axis = base x = the bar's length
+    _gripper(io, True)
+    wait_for(lambda: mock.control.world()["gripper"]["state"] == "closed", 2, what="gripper closed")
+    assert mock.control.world()["gripper"]["held_part_id"] is None
+    assert any(e["name"] == "grasp_failed" for e in mock.control.events(types=["fault"]))
+    _gripper(io, False)
+    wait_for(lambda: mock.control.world()["gripper"]["state"] == "open", 2, what="gripper open")
+    across = F.T_to_pose(F.make_T(F.rot_z(math.pi / 2) @ F.rot_x(math.pi), [0.35, 0.0, 0.01]))
+    assert c.moveL(across, 0.25, 1.2)
+    _gripper(io, True)
+    wait_for(lambda: r.getDigitalInState(G.held_input_bit), 2, what="held across the bar")
+    assert mock.control.part("bar")["location"] == "gripper"
+    _gripper(io, False)
