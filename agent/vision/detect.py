@@ -108,25 +108,37 @@ class ColourDetector:
 
     def find(self, image_bgr: np.ndarray) -> list[Candidate]:
         """All candidates of all objects in a BGR image as captured (distorted)."""
+        out = []
+        for k, roi in self.blobs(image_bgr):
+            cand = self.refine(image_bgr, roi, k)
+            if cand is not None:
+                out.append(cand)
+        return out
+
+    def blobs(self, image_bgr: np.ndarray) -> list[tuple[int, tuple[int, int, int, int]]]:
+        """The full search: (object index, refinement window x0, y0, x1, y1) of every blob large
+        enough, found at 1/`coarse_step` resolution."""
         H, W = image_bgr.shape[:2]
         s = self.step
         small = image_bgr if s == 1 else cv2.resize(image_bgr, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
         hsv_small = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
         min_area = self.cfg.detector.min_area_px
         out = []
-        for spec, ranges in self.ranges:
+        for k, (_, ranges) in enumerate(self.ranges):
             mask = self._mask(hsv_small, ranges)
             contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             for c in contours:
                 if cv2.contourArea(c) * s * s < min_area * 0.5:
                     continue
                 x, y, w, h = cv2.boundingRect(c)
-                roi = (max(x * s - self.pad, 0), max(y * s - self.pad, 0),
-                       min((x + w) * s + self.pad, W), min((y + h) * s + self.pad, H))
-                cand = self._refine(image_bgr, roi, spec, ranges)
-                if cand is not None:
-                    out.append(cand)
+                out.append((k, (max(x * s - self.pad, 0), max(y * s - self.pad, 0),
+                                min((x + w) * s + self.pad, W), min((y + h) * s + self.pad, H))))
         return out
+
+    def refine(self, image_bgr: np.ndarray, roi: tuple[int, int, int, int], k: int) -> Candidate | None:
+        """The candidate of object `k` in a refinement window (its sub-pixel outline), or None."""
+        spec, ranges = self.ranges[k]
+        return self._refine(image_bgr, roi, spec, ranges)
 
     # ------------------------------------------------------------------ sub-pixel outline
 

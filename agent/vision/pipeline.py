@@ -18,6 +18,7 @@ from agent.vision import geometry
 from agent.vision.camera.base import Frame
 from agent.vision.detect import ColourDetector, Measurement
 from agent.vision.filter import Observation, TemporalFilter
+from agent.vision.tracking import BlobTracker, MeasurementCache
 from schemas.config import CellConfig
 from schemas.vision import Detection, DetectionFrame
 
@@ -30,9 +31,12 @@ class Pipeline:
     """`process(frame) -> DetectionFrame`; `annotate(image, msg) -> image`. Build once per config:
     kernels, thresholds and the marker detector are prepared here."""
 
-    def __init__(self, cfg: CellConfig) -> None:
+    def __init__(self, cfg: CellConfig, track: bool = True) -> None:
         self.cfg = cfg
         self.detector = ColourDetector(cfg)
+        # the fixed camera: unchanged blobs are not measured again (agent.vision.tracking); track=False: every frame afresh
+        self.tracker = BlobTracker(self.detector) if track else None
+        self.measured = MeasurementCache()
         self.filter = TemporalFilter(cfg.filter)
         self.frame_id = "workspace" if cfg.workspace is not None else "camera"
         self.K = cfg.camera.camera_matrix()
@@ -41,7 +45,7 @@ class Pipeline:
         if cfg.workspace is not None:
             from agent.vision.workspace import WorkspaceLocator
 
-            self.workspace = WorkspaceLocator(cfg)
+            self.workspace = WorkspaceLocator(cfg, track=track)
         self.last_pose = None  # WorkspacePose of the last frame (workspace mode)
         self._labels = {o.name: i for i, o in enumerate(cfg.objects)}
 
@@ -49,20 +53,23 @@ class Pipeline:
         """Forget the filter's tracks and the cached workspace pose (a new, unrelated scene)."""
         self.filter.reset()
         self.last_pose = None
+        self.measured.reset()
+        if self.tracker is not None:
+            self.tracker.reset()
         if self.workspace is not None:
             self.workspace.reset()
 
     def measure(self, image_bgr: np.ndarray) -> list[Measurement]:
         """Detect and measure every configured object (no filter), best first."""
-        cands = self.detector.find(image_bgr)
+        cands = self.tracker.find(image_bgr) if self.tracker is not None else self.detector.find(image_bgr)
         if self.workspace is None:
-            found = [self.detector.measure_camera(c) for c in cands]
+            found = self.measured.measure(cands, None, self.detector.measure_camera)
         else:
             pose = self.workspace.locate(image_bgr)
             self.last_pose = pose
             if pose is None:
                 return []
-            found = [self.workspace.measure(c, pose) for c in cands]
+            found = self.measured.measure(cands, pose, lambda c: self.workspace.measure(c, pose))
         return sorted((m for m in found if m is not None), key=lambda m: -m.confidence)
 
     def process(self, frame: Frame) -> DetectionFrame:

@@ -1,8 +1,9 @@
 """The ArUco workspace (seed 001): the marker plane as the measurement frame.
 
 `WorkspaceLocator.locate(image)` finds the configured markers (cv2.aruco.ArucoDetector, sub-pixel
-corners), takes each marker's centre as the intersection of its undistorted diagonals (the exact
-image of the centre under perspective, unlike the mean of the corners), fits the homography from
+corners; tracked between frames of the fixed camera, see `agent.vision.tracking`), takes each
+marker's centre as the intersection of its undistorted diagonals (the exact image of the centre
+under perspective, unlike the mean of the corners), fits the homography from
 the marker centres (workspace metres) to the image (four or more markers; RANSAC when five or more
 are found, so one bad or missing marker of five is tolerated) and recovers the camera pose from it
 (decomposition, then refinement by `cv2.solvePnP`).
@@ -26,6 +27,7 @@ import numpy as np
 
 from agent.vision import geometry
 from agent.vision.detect import MIN_WALL_PX, WALL_FACING_COS, Candidate, Measurement, confidence
+from agent.vision.tracking import grow, patch_changed
 from schemas.config import CellConfig
 from schemas.frames import wrap_half_turn
 
@@ -45,6 +47,13 @@ class WorkspacePose:
     @property
     def T_workspace_camera(self) -> np.ndarray:
         return np.linalg.inv(self.T_camera_workspace)
+
+
+@dataclass
+class MarkerStats:
+    full_searches: int = 0
+    refound: int = 0  # frames where a changed marker was re-detected near its last position
+    reused: int = 0  # frames where no marker changed: the last pose
 
 
 def _line_intersection(a0, a1, b0, b1) -> np.ndarray:
@@ -72,7 +81,7 @@ def pose_from_homography(H: np.ndarray) -> np.ndarray:
 
 
 class WorkspaceLocator:
-    def __init__(self, cfg: CellConfig) -> None:
+    def __init__(self, cfg: CellConfig, track: bool = True) -> None:
         if cfg.workspace is None:
             raise ValueError("WorkspaceLocator needs a [workspace] table")
         self.cfg = cfg
@@ -88,25 +97,87 @@ class WorkspaceLocator:
         self.K = cfg.camera.camera_matrix()
         self.dist = cfg.camera.dist_coeffs()
         self.fx = float(self.K[0, 0])
+        self.track = track  # False: a full search on every frame
+        self.stats = MarkerStats()
+        self.reset()
 
     def reset(self) -> None:
-        """Nothing is cached between frames (kept for symmetry with the pipeline)."""
+        """Forget the tracked markers (a new, unrelated scene): the next frame is a full search."""
+        self._tracks: dict[int, tuple[tuple[int, int, int, int], np.ndarray, np.ndarray]] = {}
+        self._last: WorkspacePose | None = None
+        self._shape: tuple[int, ...] | None = None
 
     # ------------------------------------------------------------------ markers
 
     def locate(self, image_bgr: np.ndarray) -> WorkspacePose | None:
-        """The workspace pose from the markers in this image, or None with fewer than four."""
-        gray = image_bgr if image_bgr.ndim == 2 else cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+        """The workspace pose from the markers in this image, or None with fewer than four.
+
+        The markers are tracked (`agent.vision.tracking`): when none of their patches changed, the
+        last pose is given back (the same object); a changed marker is re-detected near its last
+        position; the full-image search runs on the first frame and whenever a marker is lost."""
+        if self.track and self._last is not None and image_bgr.shape == self._shape:
+            markers = self._tracked(image_bgr)
+            if markers is None:
+                self.stats.reused += 1
+                return self._last
+            if markers:
+                self.stats.refound += 1
+                return self._remember(image_bgr, markers)
+            log.debug("workspace: a tracked marker is lost: full search")
+        self.stats.full_searches += 1
+        return self._remember(image_bgr, self._detect(image_bgr))
+
+    def _detect(self, image: np.ndarray) -> dict[int, np.ndarray]:
+        """Every configured marker in the image: id -> its 4 corners (px), in detection order."""
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         corners, ids, _ = self.detector.detectMarkers(gray)
+        out: dict[int, np.ndarray] = {}
         if ids is None:
+            return out
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            i = int(i)
+            if i in self.plane_xy and i not in out:
+                out[i] = c.reshape(4, 2).astype(np.float64)
+        return out
+
+    def _tracked(self, image: np.ndarray) -> dict[int, np.ndarray] | None:
+        """None: no marker changed. Else the markers with the changed ones re-detected near their
+        last position ({} when one of them is lost there)."""
+        changed = [i for i, (roi, ref, _) in self._tracks.items()
+                   if patch_changed(image[roi[1]:roi[3], roi[0]:roi[2]], ref)]
+        if not changed:
+            return None
+        H, W = image.shape[:2]
+        out = {i: c4 for i, (_, _, c4) in self._tracks.items()}
+        for i in changed:
+            roi, _, c4 = self._tracks[i]
+            side = int(np.ceil(np.ptp(c4, axis=0).max()))
+            x0, y0, x1, y1 = grow(roi, side, W, H)
+            found = self._detect(image[y0:y1, x0:x1])
+            if i not in found:
+                return {}
+            out[i] = found[i] + np.array([x0, y0], float)
+        return out
+
+    def _remember(self, image: np.ndarray, markers: dict[int, np.ndarray]) -> WorkspacePose | None:
+        pose = self._pose(markers)
+        self._last, self._shape, self._tracks = pose, image.shape, {}
+        if pose is None:
+            return None
+        H, W = image.shape[:2]
+        for i, c4 in markers.items():
+            lo, hi = c4.min(axis=0), c4.max(axis=0)
+            pad = int(np.ceil(0.25 * (hi - lo).max())) + 2  # the white border around the code
+            roi = grow((int(lo[0]), int(lo[1]), int(np.ceil(hi[0])) + 1, int(np.ceil(hi[1])) + 1), pad, W, H)
+            self._tracks[i] = (roi, image[roi[1]:roi[3], roi[0]:roi[2]].copy(), c4)
+        return pose
+
+    def _pose(self, markers: dict[int, np.ndarray]) -> WorkspacePose | None:
+        if not markers:
             log.debug("workspace: no markers found")
             return None
         plane, img, px = [], [], {}
-        for c, i in zip(corners, ids.ravel(), strict=True):
-            i = int(i)
-            if i not in self.plane_xy or i in px:
-                continue
-            c4 = c.reshape(4, 2).astype(np.float64)
+        for i, c4 in markers.items():
             n4 = geometry.undistort_normalized(c4, self.K, self.dist)
             centre = _line_intersection(n4[0], n4[2], n4[1], n4[3])
             plane.append(self.plane_xy[i])
