@@ -58,6 +58,7 @@ class JobResult:
     cycle_s: float | None = None
     reason: str | None = None
     part_pose: list[float] = field(default_factory=list)
+    tray_parts: int | None = None  # the bin cell: parts already lying in the tray at the drop
 
 
 def _cli(python: str = sys.executable) -> list[str]:
@@ -184,6 +185,11 @@ class Simulation:
             self.spec = self.cfg0.object(self.label)
         except KeyError:
             raise ConfigError(f"sim.label: {self.label!r} is not among the configured objects") from None
+        self.tray = None
+        if self.cfg0.detector.kind == "learned":  # the bin cell: deliveries into a tray of other parts
+            from agent.cell.tray import Tray
+
+            self.tray = Tray(self.cfg0, self.label)
 
     # ------------------------------------------------------------------ processes
 
@@ -342,14 +348,24 @@ class Simulation:
         s = self.cfg0.sim
         delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
         part_id = f"part-{delivery_id}"
-        pose = self.random_pose(rng)
+        layout = self.tray.layout(rng) if self.tray is not None else None
+        pose = layout.delivered.pose if layout is not None else self.random_pose(rng)
         res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
         cell.results.append(res)
+        tray_ids: list[str] = []
         try:
             self._check_alive(cell)
+            if layout is not None:
+                tray_ids = self._lay_tray(cell, part_id, layout)
+                res.tray_parts = len(tray_ids)
             t_drop = time.monotonic()
-            cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
-                                         depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
+            if layout is not None:
+                w, d, h = layout.delivered.size_m
+                cell.mock.control.place_part(part_id, self.label, pose, width_m=w, depth_m=d, thickness_m=h,
+                                             look=layout.delivered.look)
+            else:
+                cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
+                                             depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
             cell.tracker.deliver(delivery_id, label=self.label, timeout_s=s.ack_timeout_s)
             st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
             res.cycle_s = time.monotonic() - t_drop
@@ -365,7 +381,19 @@ class Simulation:
             log.error("%s %s: %s", cell.cell_id, delivery_id, e)
         finally:
             self._clear_part(cell, part_id)
+            for tid in tray_ids:
+                self._clear_part(cell, tid)
         return res
+
+    def _lay_tray(self, cell: Cell, part_id: str, layout: Any) -> list[str]:
+        """The parts already lying in the tray before the drop (the bin cell)."""
+        ids = []
+        for j, p in enumerate(layout.clutter):
+            tid = f"{part_id}-tray{j + 1}"
+            w, d, h = p.size_m
+            cell.mock.control.place_part(tid, p.label, p.pose, width_m=w, depth_m=d, thickness_m=h, look=p.look)
+            ids.append(tid)
+        return ids
 
     def run_cell(self, cell: Cell) -> None:
         rng = np.random.default_rng([self.seed, cell.index])
@@ -399,7 +427,8 @@ def summary(results: list[JobResult], deliveries_total: int) -> dict[str, Any]:
         "jobs": [{"delivery_id": r.delivery_id, "status": r.status,
                   "pick_error_m": None if r.pick_error_m is None else round(r.pick_error_m, 6),
                   "cycle_s": None if r.cycle_s is None else round(r.cycle_s, 3),
-                  "cell_id": r.cell_id, "reason": r.reason} for r in results],
+                  "cell_id": r.cell_id, "reason": r.reason,
+                  **({} if r.tray_parts is None else {"tray_parts": r.tray_parts})} for r in results],
     }
 
 

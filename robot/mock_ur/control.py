@@ -84,14 +84,17 @@ class MockControl:
         return self.call("ping")
 
     def place_part(self, part_id: str, label: str, pose: Sequence[float], width_m: float = 0.04,
-                   depth_m: float | None = None, thickness_m: float = 0.02, location: str = "table") -> None:
+                   depth_m: float | None = None, thickness_m: float = 0.02, location: str = "table",
+                   look: dict[str, Any] | None = None) -> None:
         """Put a part in the world. `pose` = UR pose [x,y,z,rx,ry,rz] (base = table frame) of the
         part's top-face centre, +z out of the face; size: width along the part's x, depth along y,
         thickness below the top face. `location`: table | vise | gripper (handed to the gripper:
         its output set, the part held at `pose` relative to the TCP as it is now, e.g. a
-        calibration target)."""
+        calibration target). `look`: how the simulated camera renders it
+        (`robot.mock_ur.world.check_look`: shape, colours; a tray part of the bin cell)."""
+        extra = {} if look is None else {"look": look}
         self.call("place_part", part_id=part_id, label=label, pose=[float(x) for x in pose],
-                  size_m=[width_m, width_m if depth_m is None else depth_m, thickness_m], location=location)
+                  size_m=[width_m, width_m if depth_m is None else depth_m, thickness_m], location=location, **extra)
 
     def set_output(self, bit: int, value: bool) -> None:
         """Set a digital output bit (0-17) as an operator would from the pendant."""

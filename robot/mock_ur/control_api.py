@@ -96,7 +96,7 @@ def _place_part(server: MockServer, args: Args) -> Any:
     ctl.world.T_base_tcp = ctl.arm.T_base_tcp  # the TCP as it is now (a part handed to the gripper)
     location = str(args.get("location", "table"))
     ctl.world.place_part(str(args["part_id"]), str(args.get("label", "")), pose,
-                         tuple(float(s) for s in size), location)
+                         tuple(float(s) for s in size), location, look=args.get("look"))
     if location == "gripper":
         # handed to the gripper = the gripper closed on it, in the same control cycle
         # (the world follows the output's level: a low output would drop it at once)

@@ -28,16 +28,60 @@ class Part:
     location: str = "table"  # table | gripper | vise
     T_tcp_part: np.ndarray | None = None
     machined: bool = False
+    look: dict[str, Any] | None = None  # how the simulated camera renders it (see `check_look`)
 
     def info(self, T_base_tcp: np.ndarray) -> dict[str, Any]:
         T = self.pose_T(T_base_tcp)
-        return {"part_id": self.part_id, "label": self.label, "pose": F.T_to_pose(T),
-                "size_m": list(self.size_m), "location": self.location, "machined": self.machined}
+        out = {"part_id": self.part_id, "label": self.label, "pose": F.T_to_pose(T),
+               "size_m": list(self.size_m), "location": self.location, "machined": self.machined}
+        if self.look is not None:
+            out["look"] = dict(self.look)
+        return out
 
     def pose_T(self, T_base_tcp: np.ndarray) -> np.ndarray:
         if self.location == "gripper" and self.T_tcp_part is not None:
             return T_base_tcp @ self.T_tcp_part
         return self.T_base_part
+
+
+# ---------------------------------------------------------------------- tray parts
+
+LOOK_SHAPES = ("rod", "box", "cylinder")
+
+
+def _bgr(value: Any, key: str) -> list[float]:
+    if (not isinstance(value, (list, tuple)) or len(value) != 3
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 255 for v in value)):
+        raise ValueError(f"look.{key} must be 3 numbers 0..255 (B, G, R), got {value!r}")
+    return [float(v) for v in value]
+
+
+def check_look(look: Any) -> dict[str, Any]:
+    """A part's appearance for the simulated camera (the mock only stores and reports it):
+    `shape` rod | box | cylinder, `body_bgr`, optional `cap_bgr` with `cap_fraction` (0..0.5,
+    a rod's cap), optional `specular` (0..1) and `shininess` (1..200). Unknown keys are refused."""
+    if not isinstance(look, dict):
+        raise ValueError(f"look must be an object, got {type(look).__name__}")
+    allowed = {"shape", "body_bgr", "cap_bgr", "cap_fraction", "specular", "shininess"}
+    extra = sorted(set(look) - allowed)
+    if extra:
+        raise ValueError(f"look: unknown keys {extra} (allowed: {sorted(allowed)})")
+    if look.get("shape") not in LOOK_SHAPES:
+        raise ValueError(f"look.shape must be one of {list(LOOK_SHAPES)}, got {look.get('shape')!r}")
+    out: dict[str, Any] = {"shape": look["shape"], "body_bgr": _bgr(look.get("body_bgr"), "body_bgr")}
+    if look.get("cap_bgr") is not None:
+        out["cap_bgr"] = _bgr(look["cap_bgr"], "cap_bgr")
+        frac = look.get("cap_fraction", 0.25)
+        if not isinstance(frac, (int, float)) or not 0 <= frac <= 0.5:
+            raise ValueError(f"look.cap_fraction must be 0..0.5, got {frac!r}")
+        out["cap_fraction"] = float(frac)
+    for key, lo, hi in (("specular", 0.0, 1.0), ("shininess", 1.0, 200.0)):
+        if key in look:
+            v = look[key]
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"look.{key} must be {lo}..{hi}, got {v!r}")
+            out[key] = float(v)
+    return out
 
 
 def _bit_name_map(g: GripperConfig, m: MillConfig) -> tuple[dict[int, str], dict[int, str]]:
@@ -84,12 +128,14 @@ class World:
     # ------------------------------------------------------------------ parts
 
     def place_part(self, part_id: str, label: str, pose: list[float], size_m: tuple[float, float, float],
-                   location: str = "table") -> None:
+                   location: str = "table", look: dict[str, Any] | None = None) -> None:
+        if look is not None:
+            look = check_look(look)
         if location not in ("table", "vise", "gripper"):
             raise ValueError(f"location must be table, vise or gripper, got {location!r}")
         if part_id in self.parts and self.parts[part_id].location == "gripper":
             raise ValueError(f"part {part_id!r} is held by the gripper")
-        part = Part(part_id, label, F.pose_to_T(pose), size_m, location)
+        part = Part(part_id, label, F.pose_to_T(pose), size_m, location, look=look)
         if location == "gripper":
             # Handed to the gripper (a calibration target, an operator's test part): held at this
             # base-frame pose relative to the TCP as it is now, the gripper closed on it.

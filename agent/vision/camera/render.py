@@ -418,16 +418,16 @@ class _Tracer:
         colour[other] = self.albedo[hits.mat[other]] * level[other, None]
         idx = hits.part_idx
         if idx.size:
-            l = np.asarray(L.direction, float)
-            l = (l / np.linalg.norm(l)).astype(np.float32)
+            lt = np.asarray(L.direction, float)
+            lt = (lt / np.linalg.norm(lt)).astype(np.float32)
             n = hits.part_n
-            ndl = np.maximum(n @ l, 0.0)
-            diffuse = np.float32(L.ambient) + np.float32(1.0 - L.ambient) * ndl / np.float32(max(l[2], 0.2))
+            ndl = np.maximum(n @ lt, 0.0)
+            diffuse = np.float32(L.ambient) + np.float32(1.0 - L.ambient) * ndl / np.float32(max(lt[2], 0.2))
             colour[idx] *= diffuse[:, None]
             pz = np.float32(C[2]) + t[idx] * rays.dz[idx]
             vx, vy, vz = np.float32(C[0]) - px[idx], np.float32(C[1]) - py[idx], np.float32(C[2]) - pz
             vn = np.maximum(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-9)
-            hx, hy, hz = vx / vn + l[0], vy / vn + l[1], vz / vn + l[2]
+            hx, hy, hz = vx / vn + lt[0], vy / vn + lt[1], vz / vn + lt[2]
             hn = np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-9)
             ndh = np.maximum((n[:, 0] * hx + n[:, 1] * hy + n[:, 2] * hz) / hn, 0.0)
             m = hits.mat[idx]

@@ -19,13 +19,22 @@ Classes map onto solids through `ObjectSpec.resolved_shape`: "rod" (`width_m` = 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from agent.vision.camera.render import Lighting, Material, Part, RenderTruth, Scene, TableLook, polygons_overlap, render
+from agent.vision.camera.render import (
+    Lighting,
+    Material,
+    Part,
+    RenderTruth,
+    Scene,
+    TableLook,
+    polygons_overlap,
+    render,
+)
 from agent.vision.camera.synthetic import markers_in_view
 from schemas.config import CellConfig, ObjectSpec
 from schemas.errors import CameraError
@@ -233,10 +242,11 @@ def _touching(part: Part, other: Part, direction_rad: float) -> Part:
 
 
 def place_parts(cfg: CellConfig, rng: np.random.Generator, parts: Sequence[Part], placed: Sequence[Part] = (),
-                ranges: FamilyRanges = FAMILY, max_tries: int = 300) -> list[Part]:
+                ranges: FamilyRanges = FAMILY, max_tries: int = 300,
+                extra_ok: Callable[[Part, Sequence[Part]], bool] | None = None) -> list[Part]:
     """Give each part of `parts` a random position and yaw among `placed` (those keep theirs):
-    inside the workspace, clear of the markers, some touching a neighbour, none overlapping.
-    Parts that find no room in `max_tries` are left out."""
+    inside the workspace, clear of the markers, some touching a neighbour, none overlapping (and
+    `extra_ok(candidate, placed)` where given). Parts that find no room in `max_tries` are left out."""
     x0, y0, x1, y1 = workspace_rect(cfg)
     out = list(placed)
     for p in parts:
@@ -246,7 +256,7 @@ def place_parts(cfg: CellConfig, rng: np.random.Generator, parts: Sequence[Part]
             if out and rng.uniform() < ranges.touching_probability:
                 other = out[int(rng.integers(len(out)))]
                 cand = _touching(cand, other, float(rng.uniform(-math.pi, math.pi)))
-            if placement_ok(cfg, cand, out, ranges):
+            if placement_ok(cfg, cand, out, ranges) and (extra_ok is None or extra_ok(cand, out)):
                 out.append(cand)
                 break
     return out[len(placed):]

@@ -20,11 +20,23 @@ import numpy as np
 INF = np.inf
 
 
+def _quiet(fn):
+    """inf·0 and 0/0 at grazing rays are handled by the comparisons that follow: no warnings."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with np.errstate(all="ignore"):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
 def _safe_div(a, b):
     with np.errstate(divide="ignore", invalid="ignore"):
         return a / b
 
 
+@_quiet
 def box(ox, oy, oz, dx, dy, dz, hx: float, hy: float, h: float):
     """Box |x| <= hx, |y| <= hy, 0 <= z <= h (slab method)."""
     t_near = np.full(dx.shape, -INF)
@@ -51,6 +63,7 @@ def box(ox, oy, oz, dx, dy, dz, hx: float, hy: float, h: float):
     return t, nx, ny, nz, face
 
 
+@_quiet
 def standing_cylinder(ox, oy, oz, dx, dy, dz, r: float, h: float):
     """Cylinder x² + y² <= r², 0 <= z <= h (a puck standing on its face)."""
     t_top = _safe_div(h - oz, dz)
@@ -76,6 +89,7 @@ def standing_cylinder(ox, oy, oz, dx, dy, dz, r: float, h: float):
     return t, nx, ny, nz, face
 
 
+@_quiet
 def rod(ox, oy, oz, dx, dy, dz, half_length: float, r: float):
     """Cylinder y² + (z − r)² <= r², |x| <= half_length (lying on its side, touching the table)."""
     oz_c = oz - r
