@@ -481,6 +481,28 @@ def _edge_pixels(key: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- render
 
 
+_NOISE_SPARE = 128
+
+
+@functools.lru_cache(maxsize=2)
+def _noise_field(shape: tuple[int, ...]) -> np.ndarray:
+    h, w, c = shape
+    field = np.random.default_rng(0x5EED).standard_normal((h + _NOISE_SPARE, w + _NOISE_SPARE, c), dtype=np.float32)
+    field.setflags(write=False)
+    return field
+
+
+def sensor_noise(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Unit Gaussian white noise of `shape` (H, W, 3): a random window of a field drawn once
+    (fresh Gaussian noise for 1280x720x3 costs ~30 ms, more than the rest of a simple render),
+    with a random sign and channel order: 2·128²·6 different draws, each white and Gaussian."""
+    field = _noise_field(tuple(shape))
+    h, w = shape[0], shape[1]
+    oy, ox = (int(v) for v in rng.integers(0, _NOISE_SPARE, size=2))
+    win = field[oy:oy + h, ox:ox + w][..., rng.permutation(shape[2])]
+    return win if rng.integers(2) else -win
+
+
 def render(cfg: CellConfig, scene: Scene, rng: np.random.Generator | None = None, *, supersample: int = 4,
            noise: bool = True) -> tuple[np.ndarray, RenderTruth]:
     """The BGR uint8 image (`camera.height` × `camera.width`) of `scene` and its ground truth.
@@ -509,7 +531,7 @@ def render(cfg: CellConfig, scene: Scene, rng: np.random.Generator | None = None
         img = cv2.GaussianBlur(img, (0, 0), scene.blur_px)
     if noise and scene.noise_std > 0:
         rng = rng if rng is not None else np.random.default_rng(0)
-        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(scene.noise_std)
+        img += sensor_noise(img.shape, rng) * np.float32(scene.noise_std)
     img += np.float32(0.5)
     np.clip(img, 0, 255, out=img)
     return img.astype(np.uint8), truth_of(cfg, scene, tr.lens)
