@@ -136,7 +136,7 @@ def bin_scene_from_world(cfg: CellConfig, world: dict[str, Any]):
                      direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)),
                      gradient=syn.light_gradient, gradient_dir_rad=0.5,
                      gradient_centre_xy=((min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2),
-                     gradient_span_m=max(max(xs) - min(xs), max(ys) - min(ys), 0.1))
+                     gradient_span_m=max(max(xs) - min(xs), max(ys) - min(ys), 0.1), shadow=0.7)
     table = TableLook(bgr=tuple(float(v) for v in syn.table_bgr), texture_amplitude=0.02, texture_scale_m=0.004,
                       texture_seed=syn.seed % 4)
     return Scene(T_table_camera=T_ws_cam, parts=tuple(parts), table=table, light=light, noise_std=0.0,

@@ -179,3 +179,22 @@ def test_family_scenes_keep_the_issues_ranges(cfg):
     assert counts <= set(range(1, 9)) and len(counts) >= 5
     assert labels == {"marker", "bar", "puck"}
     assert touching >= 5  # parts touch (gap < 0.2 mm) in some scenes
+
+
+def test_parts_cast_shadows_away_from_the_light(cfg):
+    el = math.radians(45.0)
+    light = Lighting(brightness=1.0, ambient=0.4, direction=(math.cos(el), 0.0, math.sin(el)), shadow=1.0)
+    puck = Part("puck", "cylinder", 0.2, 0.15, 0.0, 0.040, 0.040, 0.030, WHITE)
+    scene = Scene(top_down(cfg), (puck,), TableLook((200.0, 200.0, 200.0)), light, noise_std=0.0, blur_px=0.0,
+                  markers=False)
+    img, truth = render(cfg, scene)
+    u, v = (int(round(c)) for c in truth.objects[0].pixel_uv)
+    r_px = cfg.camera.fx * 0.020 / 0.67
+    shadow_px = cfg.camera.fx * 0.030 / 0.70  # a 30 mm tall puck under a 45 deg light: 30 mm of shadow
+    behind = img[v, int(u - r_px - shadow_px / 2), 0]  # table +x is image +u: the shadow lies towards -u
+    front = img[v, int(u + r_px + shadow_px / 2), 0]
+    assert front == pytest.approx(200, abs=1) and behind == pytest.approx(200 * 0.4, abs=2)
+    beyond = img[v, int(u - r_px - shadow_px - 8), 0]
+    assert beyond == pytest.approx(200, abs=1)
+    no_shadow, _ = render(cfg, replace(scene, light=replace(light, shadow=0.0)))
+    assert no_shadow[v, int(u - r_px - shadow_px / 2), 0] == pytest.approx(200, abs=1)

@@ -39,7 +39,9 @@ from schemas.config import CellConfig
 
 MARKER_WHITE = 235.0
 MARKER_BLACK = 25.0
-KEY_TABLE, KEY_PAPER, KEY_INK = 0, 1, 2  # surface keys below the parts' (parts: 8 + 8·i + face)
+KEY_TABLE, KEY_PAPER, KEY_INK = 0, 1, 2  # surface keys below the parts' (parts: 8 + 16·i + face [+ 4 cap])
+KEY_SHADOW_TABLE, KEY_SHADOW_PART = 3, 8  # added to a key in a part's shadow
+SHADOW_EPS_M = 1e-6
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
 
 
@@ -121,6 +123,7 @@ class Lighting:
     gradient_dir_rad: float = 0.0
     gradient_centre_xy: tuple[float, float] = (0.0, 0.0)
     gradient_span_m: float = 0.5
+    shadow: float = 0.0  # parts cast shadows: this share of the direct light is blocked in them (0: none)
 
 
 @dataclass(frozen=True)
@@ -250,10 +253,11 @@ class _Hits:
     """The nearest surface of each ray (flat arrays)."""
 
     t: np.ndarray  # distance along the ray (inf: nothing)
-    key: np.ndarray  # surface key: KEY_TABLE, KEY_PAPER, KEY_INK, parts 8 + 8·i + face
+    key: np.ndarray  # surface key: KEY_TABLE, KEY_PAPER, KEY_INK, parts 8 + 16·i + face (+ shadow offsets)
     mat: np.ndarray  # material index: 0 table, 1 paper, 2 ink, 3... the parts'
     part_idx: np.ndarray  # rays that hit a part ...
     part_n: np.ndarray  # ... and the normals there (table frame, (K, 3))
+    shadowed: np.ndarray | None = None  # bool: the point hit lies in a part's shadow
 
 
 class _Tracer:
@@ -292,6 +296,7 @@ class _Tracer:
                 bits = cv2.aruco.generateImageMarker(dictionary, m.id, n) > 127
                 self.markers.append((m, bits, n))
         self.marker_boxes = self._marker_boxes()
+        self.shadow_boxes = self._shadow_boxes()
 
     def _box_of(self, pts: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | None:
         p_cam = pts @ self.T_ct[:3, :3].T + self.T_ct[:3, 3]
@@ -324,12 +329,14 @@ class _Tracer:
         return (R[0, 0] * xn + R[0, 1] * yn + R[0, 2], R[1, 0] * xn + R[1, 1] * yn + R[1, 2],
                 R[2, 0] * xn + R[2, 1] * yn + R[2, 2])
 
-    def part_hits(self, i: int, dx, dy, dz):
-        """Intersect part i with rays from the camera centre (table-frame directions, float64)."""
+    def part_hits(self, i: int, dx, dy, dz, origin=None):
+        """Intersect part i with rays (table-frame directions, float64) from the camera centre or
+        from `origin` (x, y, z arrays)."""
         p = self.scene.parts[i]
         c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
-        ox0, oy0 = self.C[0] - p.x_m, self.C[1] - p.y_m
-        ox, oy, oz = c * ox0 + s * oy0, -s * ox0 + c * oy0, self.C[2] - p.base_z_m
+        ox_t, oy_t, oz_t = (self.C[0], self.C[1], self.C[2]) if origin is None else origin
+        ox0, oy0 = ox_t - p.x_m, oy_t - p.y_m
+        ox, oy, oz = c * ox0 + s * oy0, -s * ox0 + c * oy0, oz_t - p.base_z_m
         ldx, ldy = c * dx + s * dy, -s * dx + c * dy
         if p.shape == "rod":
             t, nx, ny, nz, face = solids.rod(ox, oy, oz, ldx, ldy, dz, p.length_m / 2, p.height_m / 2)
@@ -339,7 +346,7 @@ class _Tracer:
             t, nx, ny, nz, face = solids.box(ox, oy, oz, ldx, ldy, dz, p.length_m / 2, p.width_m / 2, p.height_m)
         body, cap = self.part_mats[i]
         mat = np.full(dx.shape, body, np.int16)
-        key = 8 + 8 * i + face.astype(np.int32)
+        key = 8 + 16 * i + face.astype(np.int32)
         if cap != body:
             lx = ox + np.where(np.isfinite(t), t, 0.0) * ldx
             on_cap = lx > p.length_m / 2 * (1.0 - 2.0 * p.cap_fraction)
@@ -390,7 +397,51 @@ class _Tracer:
             normals[idx] = nrm[near]
             hit_part[idx] = True
         part_idx = np.flatnonzero(hit_part)
-        return _Hits(t, key, mat, part_idx, normals[part_idx])
+        shadowed = self._shadows(rays, t, key) if self.scene.light.shadow > 0 else None
+        if shadowed is not None:
+            key += np.where(shadowed, np.where(key < 8, KEY_SHADOW_TABLE, KEY_SHADOW_PART), 0).astype(np.int32)
+        return _Hits(t, key, mat, part_idx, normals[part_idx], shadowed)
+
+    def _shadows(self, rays: _Rays, t: np.ndarray, key: np.ndarray) -> np.ndarray:
+        """Which hit points a part hides from the light (a ray towards it meets another part)."""
+        lt = np.asarray(self.scene.light.direction, float)
+        lt = lt / np.linalg.norm(lt)
+        shadowed = np.zeros(t.shape, bool)
+        if lt[2] <= 0.05:
+            return shadowed
+        for j, box in enumerate(self.shadow_boxes):
+            sel = rays.select(box)
+            if sel is None or sel.size == 0:
+                continue
+            k = key[sel]
+            own = (k >= 8 + 16 * j) & (k < 8 + 16 * (j + 1))  # a convex solid shades itself by Lambert alone
+            sel = sel[~own & np.isfinite(t[sel]) & ~shadowed[sel]]
+            if sel.size == 0:
+                continue
+            ts = t[sel]
+            origin = tuple(self.C[a] + ts * d[sel].astype(np.float64) + SHADOW_EPS_M * lt[a]
+                           for a, d in enumerate((rays.dx, rays.dy, rays.dz)))
+            ones = np.ones(sel.size)
+            tj, *_ = self.part_hits(j, lt[0] * ones, lt[1] * ones, lt[2] * ones, origin=origin)
+            shadowed[sel[np.isfinite(tj)]] = True
+        return shadowed
+
+    def _shadow_boxes(self) -> list[tuple[int, int, int, int] | None]:
+        """Image boxes of each part's shadow volume (the part swept away from the light down to the table)."""
+        lt = np.asarray(self.scene.light.direction, float)
+        lt = lt / np.linalg.norm(lt)
+        out = []
+        for p in self.scene.parts:
+            if self.scene.light.shadow <= 0 or lt[2] <= 0.05:
+                out.append(None)
+                continue
+            hx, hy = p.length_m / 2, p.width_m / 2
+            c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
+            pts = np.array([[p.x_m + c * sx * hx - s * sy * hy, p.y_m + s * sx * hx + c * sy * hy, z]
+                            for sx in (-1, 1) for sy in (-1, 1) for z in (p.base_z_m, p.top_z_m)])
+            ground = pts - (pts[:, 2:3] / lt[2]) * lt[None, :]
+            out.append(self._box_of(np.vstack([pts, ground]), 3))
+        return out
 
     # ------------------------------------------------------------------ shading
 
@@ -408,6 +459,11 @@ class _Tracer:
         ramp = (px - np.float32(L.gradient_centre_xy[0])) * np.float32(gx) + (py - np.float32(L.gradient_centre_xy[1])) * np.float32(gy)
         lim = np.float32(0.5 * L.gradient_span_m)
         level = np.float32(L.brightness) * (1.0 + k * np.clip(ramp, -lim, lim))
+        lit = None  # the direct light's share reaching each point (1, or 1 - shadow in a shadow)
+        if hits.shadowed is not None:
+            lit = np.where(hits.shadowed, np.float32(1.0 - L.shadow), np.float32(1.0))
+            flat_ambient = np.float32(L.ambient)
+            level = level * (flat_ambient + (np.float32(1.0) - flat_ambient) * lit)
         base = level
         if sc.table.texture_amplitude > 0:
             tex = _table_texture(sc.table.texture_seed, sc.table.texture_scale_m)
@@ -422,7 +478,13 @@ class _Tracer:
             lt = (lt / np.linalg.norm(lt)).astype(np.float32)
             n = hits.part_n
             ndl = np.maximum(n @ lt, 0.0)
-            diffuse = np.float32(L.ambient) + np.float32(1.0 - L.ambient) * ndl / np.float32(max(lt[2], 0.2))
+            direct = ndl / np.float32(max(lt[2], 0.2))
+            if lit is not None:
+                lit_i = lit[idx]
+                direct = direct * lit_i
+                # level[idx] already carries the face-up shadow factor: take it out again
+                colour[idx] /= (np.float32(L.ambient) + np.float32(1.0 - L.ambient) * lit_i)[:, None]
+            diffuse = np.float32(L.ambient) + np.float32(1.0 - L.ambient) * direct
             colour[idx] *= diffuse[:, None]
             pz = np.float32(C[2]) + t[idx] * rays.dz[idx]
             vx, vy, vz = np.float32(C[0]) - px[idx], np.float32(C[1]) - py[idx], np.float32(C[2]) - pz
@@ -432,6 +494,8 @@ class _Tracer:
             ndh = np.maximum((n[:, 0] * hx + n[:, 1] * hy + n[:, 2] * hz) / hn, 0.0)
             m = hits.mat[idx]
             highlight = self.spec[m] * np.power(ndh, self.shin[m]) * (ndl > 0) * np.float32(255.0 * L.brightness)
+            if lit is not None:
+                highlight = highlight * lit[idx]
             colour[idx] += highlight[:, None]
         return colour
 

@@ -3,7 +3,7 @@
 `sample_scene(cfg, rng)` draws one `render.Scene`: the camera pose (0.55–0.85 m from the workspace
 centre along its optical axis, the axis up to 20° from the table normal, any roll, all four markers
 in view), the table's colour and texture, the light (brightness 0.6–1.4, gradient up to 30 %
-across the workspace, directional + ambient, mild specular), the sensor (noise σ 0.5–3 grey
+across the workspace, directional + ambient, mild specular), shadows cast by the parts in most scenes, the sensor (noise σ 0.5–3 grey
 levels, blur σ 0.2–1 px) and 1–8 parts of the configured classes (`[[objects]]`), each within
 ±5 % of its nominal size, of random colour (white, black, grey aluminium, saturated, …; every
 part at least 40 in one BGR channel from the table), at random positions and yaws inside the
@@ -61,6 +61,8 @@ class FamilyRanges:
     noise_std: tuple[float, float] = (0.5, 3.0)
     blur_px: tuple[float, float] = (0.2, 1.0)
     texture_amplitude: tuple[float, float] = (0.01, 0.05)
+    shadow_probability: float = 0.7  # scenes whose parts cast shadows (the rest: none, as a simple renderer)
+    shadow: tuple[float, float] = (0.4, 1.0)  # the share of the direct light a shadow blocks
 
 
 FAMILY = FamilyRanges()
@@ -180,7 +182,8 @@ def sample_light(cfg: CellConfig, rng: np.random.Generator, ranges: FamilyRanges
     return Lighting(brightness=float(rng.uniform(*ranges.brightness)), ambient=float(rng.uniform(*ranges.ambient)),
                     direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)),
                     gradient=float(rng.uniform(0.0, ranges.max_gradient)), gradient_dir_rad=gdir,
-                    gradient_centre_xy=((x0 + x1) / 2, (y0 + y1) / 2), gradient_span_m=max(span, 1e-3))
+                    gradient_centre_xy=((x0 + x1) / 2, (y0 + y1) / 2), gradient_span_m=max(span, 1e-3),
+                    shadow=float(rng.uniform(*ranges.shadow)) if rng.uniform() < ranges.shadow_probability else 0.0)
 
 
 # ----------------------------------------------------------------------------- parts
