@@ -11,6 +11,13 @@ measurement; its markers are still rendered). `--mode workspace`: poses in the w
 needs `[workspace]`. Synthetic scenes: N random scenes (seeded by `--seed`) of the configured
 objects; in workspace mode the camera pose is also jittered per scene (±2°, ±1 cm), since the
 markers, not the config, tell the pipeline where the camera is. Datasets: see `agent.vision.synth_cmd`.
+
+With `[detector] kind = "learned"` (`config/bin.example.toml`; `--mode workspace`): the scenes are
+the bin-picking family (`--synthetic N`: scene i from `default_rng([S, i])`, the images
+`pickcell synth --seed S` writes) or a dataset whose truth.csv has `class`, `length_m`, `width_m`;
+the report is `agent.vision.metrics`' (rotated-footprint AP at IoU 0.5, 0.75, 0.5:0.95 per class
+and mean, VOC07 11-point AP@0.5, the seed's Table 1 beside ours, position and orientation error
+over the true positives at IoU ≥ 0.5, misses, false detections, class confusions).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import csv
 import json
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +34,9 @@ import cv2
 import numpy as np
 
 from agent.vision.geometry import orientation_error_rad
+from agent.vision.metrics import SCORE_THRESHOLDS, Evaluation, Footprint
 from schemas.errors import PickcellError
+from schemas.stats import percentile
 
 MATCH_RADIUS_M = 0.01
 
@@ -171,6 +181,172 @@ def evaluate_dataset(cfg, directory: Path, mode: str) -> dict:
     return {"mode": mode, "source": str(directory), **scores.table()}
 
 
+# ----------------------------------------------------------------------------- learned detector (bin scenes)
+
+# Seed 001, Table 1: DRBox-v2's AP at confidence thresholds 0.1 … 0.9 (IoU threshold not stated).
+SEED_TABLE1 = (0.69, 0.54, 0.54, 0.54, 0.54, 0.52, 0.51, 0.28, 0.01)
+# Seed 001, Table 2: position error mean / max (m), orientation error mean / max (rad).
+SEED_POSE = {"position_err_m": (0.0021, 0.0028), "orientation_err_rad": (math.radians(0.58), math.radians(1.23))}
+
+
+def truth_footprint(label: str, shape: str, x_m: float, y_m: float, yaw_rad: float, length_m: float,
+                    width_m: float) -> Footprint:
+    """A true part's footprint: a circle for a cylinder standing on its face (a puck)."""
+    if shape == "cylinder":
+        return Footprint(label, x_m, y_m, 0.0, length_m, length_m, "circle")
+    return Footprint(label, x_m, y_m, yaw_rad, length_m, width_m, "rect")
+
+
+def detection_footprint(det, cfg) -> Footprint:
+    """A detection's footprint: `width_m` along `yaw_rad` (the length), `height_m` across it; the
+    configured size where the detector measured none; a circle for a cylinder class."""
+    try:
+        spec = cfg.object(det.label)
+    except KeyError:
+        spec = None
+    nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m)) if spec else (0.0, 0.0)
+    length = det.width_m if det.width_m is not None else nominal[0]
+    width = getattr(det, "height_m", None)
+    width = width if width is not None else nominal[1]
+    x, y = float(det.position_m[0]), float(det.position_m[1])
+    if spec is not None and spec.resolved_shape == "cylinder":
+        d = (length + width) / 2
+        return Footprint(det.label, x, y, 0.0, d, d, "circle", float(det.confidence))
+    return Footprint(det.label, x, y, float(det.yaw_rad), float(length), float(width), "rect", float(det.confidence))
+
+
+def score_scenes(cfg, scenes, detect) -> dict:
+    """`scenes`: iterable of (image, [truth Footprint]); `detect(image)` -> detections (objects with
+    label, position_m, yaw_rad, width_m, height_m, confidence). The metrics report
+    (`agent.vision.metrics.Evaluation`) with the time `detect` took per image."""
+    ev = Evaluation()
+    times_s = []
+    for img, truths in scenes:
+        t0 = time.perf_counter()
+        dets = list(detect(img))
+        times_s.append(time.perf_counter() - t0)
+        ev.add(truths, [detection_footprint(d, cfg) for d in dets])
+    out = ev.report()
+    if times_s:
+        ms = np.array(times_s) * 1e3
+        out["detect_ms"] = {"p50": percentile(ms, 50), "p99": percentile(ms, 99)}
+    return out
+
+
+def _pipeline_detect(cfg):
+    from agent.vision.camera.base import Frame
+    from agent.vision.pipeline import Pipeline
+
+    pipeline = Pipeline(cfg)
+    seq = [0]
+
+    def detect(img):
+        pipeline.reset()  # every image a new scene: no tracking, no filter history
+        seq[0] += 1
+        return pipeline.process(Frame(image_bgr=img, seq=seq[0], stamp_ns=seq[0], source="eval")).detections
+
+    return detect
+
+
+def family_scenes(cfg, n: int, seed: int):
+    """N scenes of the bin-picking family, scene i drawn from `default_rng([seed, i])` (the images
+    `pickcell synth --config … --seed S --count N` writes)."""
+    from agent.vision.camera.scene import render_random
+
+    for i in range(n):
+        img, truth = render_random(cfg, np.random.default_rng([seed, i]))
+        yield img, [truth_footprint(o.label, o.shape, o.position_table_m[0], o.position_table_m[1],
+                                    o.yaw_table_rad, o.length_m, o.width_m) for o in truth.objects if o.visible]
+
+
+def dataset_scenes(cfg, directory: Path):
+    """The images of a dataset folder with their truth.csv rows (class, ws_x_m, ws_y_m,
+    ws_yaw_rad, length_m, width_m; shape, else the class's configured shape)."""
+    from agent.vision.detect_cmd import read_image
+
+    truth_csv = directory / "truth.csv"
+    if not truth_csv.is_file():
+        raise PickcellError(f"dataset {directory}: no truth.csv (see `pickcell synth --out DIR --count N`)")
+    by_image: dict[str, list[Footprint]] = {}
+    need = "image,class,ws_x_m,ws_y_m,ws_yaw_rad,length_m,width_m"
+    with open(truth_csv, newline="", encoding="utf-8") as f:
+        for k, row in enumerate(csv.DictReader(f), start=2):
+            try:
+                label = row.get("class") or row["label"]
+                shape = row.get("shape")
+                if not shape:
+                    shape = cfg.object(label).resolved_shape
+                fp = truth_footprint(label, shape, float(row["ws_x_m"]), float(row["ws_y_m"]),
+                                     float(row["ws_yaw_rad"]), float(row["length_m"]), float(row["width_m"]))
+                name = row["image"]
+            except (KeyError, TypeError, ValueError) as e:
+                raise PickcellError(f"{truth_csv}:{k}: bad row ({e}); columns: {need}") from None
+            if not all(math.isfinite(v) for v in (fp.x_m, fp.y_m, fp.yaw_rad, fp.length_m, fp.width_m)):
+                raise PickcellError(f"{truth_csv}:{k}: non-finite value in a row")
+            by_image.setdefault(name, []).append(fp)
+    for name, truths in sorted(by_image.items()):
+        path = directory / name
+        img, _ = read_image(path, cfg.camera.width, cfg.camera.height)
+        yield img, truths
+
+
+def evaluate_learned(cfg, *, synthetic: int | None = None, seed: int = 1, dataset: Path | None = None,
+                     detect=None) -> dict:
+    """`pickcell eval --mode workspace` for `[detector] kind = "learned"`: footprint AP, Table 1,
+    pose errors and counts (`agent.vision.metrics`)."""
+    detect = detect or _pipeline_detect(cfg)
+    if synthetic is not None:
+        res = score_scenes(cfg, family_scenes(cfg, synthetic, seed), detect)
+        source = f"synthetic N={synthetic} seed={seed} (bin scene family)"
+    else:
+        res = score_scenes(cfg, dataset_scenes(cfg, dataset), detect)
+        source = str(dataset)
+    return {"mode": "workspace", "detector": "learned", "model": cfg.detector.model, "source": source,
+            "min_score": cfg.detector.min_score, **res,
+            "seed001": {"table1_ap": dict(zip((f"{t:.1f}" for t in SCORE_THRESHOLDS), SEED_TABLE1, strict=True)),
+                        "position_err_m": dict(zip(("mean", "max"), SEED_POSE["position_err_m"], strict=True)),
+                        "orientation_err_rad": dict(zip(("mean", "max"), SEED_POSE["orientation_err_rad"],
+                                                        strict=True))}}
+
+
+def _f(v, fmt: str = "{:.3f}") -> str:
+    return "  -  " if v is None else fmt.format(v)
+
+
+def format_learned(res: dict) -> str:
+    lines = [f"pickcell eval: {res['source']}, mode workspace, learned detector {res['model']} "
+             f"(min_score {res['min_score']})",
+             f"  objects {res['objects']} in {res['images']} scenes, detections {res['detections']}: "
+             f"found {res['found']}, missed {res['missed']}, false {res['false']} "
+             f"(duplicates {res['duplicates']}), class confusions {res['confused']}"]
+    for t_label, row in sorted(res["confusion"].items()):
+        lines.append("    confused: " + ", ".join(f"{t_label} seen as {d}: {n}" for d, n in sorted(row.items())))
+    lines.append("  AP, rotated IoU of the footprints (DOTA, all-point)   @0.5    @0.75   @0.5:0.95   VOC07 11-pt @0.5")
+    for label, c in res["classes"].items():
+        lines.append(f"    {label:12s} {c['objects']:5d} objects {c['detections']:5d} detections   "
+                     f"{_f(c['ap50'])}   {_f(c['ap75'])}   {_f(c['ap50_95'])}       {_f(c['voc11_ap50'])}")
+    m = res["mean"]
+    lines.append(f"    {'mean':12s} {'':34s}{_f(m['ap50'])}   {_f(m['ap75'])}   {_f(m['ap50_95'])}       "
+                 f"{_f(m['voc11_ap50'])}")
+    thr = [row["min_score"] for row in res["score_table"]]
+    lines.append("  Table 1 (seed 001): AP at score thresholds " + " ".join(f"{t:5.1f}" for t in thr))
+    lines.append("    seed 001 DRBox-v2 (IoU not stated)       " + " ".join(f"{v:5.2f}" for v in SEED_TABLE1))
+    for key, name in (("ap50", "ours AP@0.5, all-point"), ("voc11_ap50", "ours AP@0.5, VOC07 11-point"),
+                      ("precision", "ours precision @0.5"), ("recall", "ours recall @0.5")):
+        lines.append(f"    {name:40s} " + " ".join(_f(row[key], "{:5.2f}") for row in res["score_table"]))
+    p, o = res["position_err_m"], res["orientation_err_rad"]
+    sp, so = SEED_POSE["position_err_m"], SEED_POSE["orientation_err_rad"]
+    lines.append(f"  position error (x-y, {p['n']} true positives at IoU >= 0.5): mean {_f(p['mean'] and p['mean'] * 1e3)} mm, "
+                 f"max {_f(p['max'] and p['max'] * 1e3)} mm   (seed 001 Table 2: {sp[0] * 1e3:.1f} / {sp[1] * 1e3:.1f} mm)")
+    lines.append(f"  orientation error asin|sin dθ| ({o['n']} rods and bars): mean "
+                 f"{_f(o['mean'] and math.degrees(o['mean']))} deg, max {_f(o['max'] and math.degrees(o['max']))} deg"
+                 f"   (seed 001: {math.degrees(so[0]):.2f} / {math.degrees(so[1]):.2f} deg)")
+    if "detect_ms" in res:
+        d = res["detect_ms"]
+        lines.append(f"  pipeline per image (as run here, not a benchmark): p50 {d['p50']:.1f} ms, p99 {d['p99']:.1f} ms")
+    return "\n".join(lines)
+
+
 def format_table(res: dict) -> str:
     lines = [f"pickcell eval: {res['source']}, mode {res['mode']}",
              f"  objects {res['objects']} in {res['scenes']} scenes: found {res['found']}, "
@@ -200,6 +376,19 @@ def run_eval(config: Path | None, *, dataset: Path | None = None, synthetic: int
     cfg = load_config(config)
     if not cfg.objects:
         raise PickcellError("no [[objects]] configured: nothing to evaluate")
+    if cfg.detector.kind == "learned":
+        if mode != "workspace":
+            raise PickcellError('the learned detector ([detector] kind = "learned") reports in the workspace frame: '
+                                "use --mode workspace")
+        if cfg.workspace is None:
+            raise PickcellError('[detector] kind = "learned" needs a [workspace] table')
+        if synthetic is not None and synthetic < 1:
+            raise PickcellError(f"--synthetic must be >= 1, got {synthetic}")
+        if dataset is not None and not dataset.is_dir():
+            raise PickcellError(f"--dataset {dataset}: not a folder")
+        res = evaluate_learned(cfg, synthetic=synthetic, seed=seed, dataset=dataset)
+        sys.stdout.write((json.dumps(res) if json_out else format_learned(res)) + "\n")
+        return 0
     if mode == "workspace" and cfg.workspace is None:
         raise PickcellError("--mode workspace needs a [workspace] table (e.g. config/workspace.example.toml)")
     if synthetic is not None:
