@@ -5,7 +5,13 @@
    seed pipeline (HSV → inRange → erode/dilate → Canny → findContours → largest bounding box →
    pinhole arithmetic), both from images in memory and with `cv2.imread` of PNG files, measured
    in the same run — with OpenCV's default threads and on one core (`cv2.setNumThreads(1)`).
-2. Process to process: `pickcell detect` over K 1280x720 PNG files against a script running the
+2. Tracking (`bench_tracking`, one thread): the camera is fixed and a delivered part lies still,
+   so the figure that matters in the cell is a stream of frames of one scene differing by sensor
+   noise. The tracked pipeline (`agent.vision.tracking`) against the bare seed pipeline on the
+   same frames, at 640x480 and 1280x720 (camera mode), for a still scene and for a new scene every
+   30 frames (a full search each time); and the HSV workspace mode (`workspace.example.toml`:
+   ArUco markers tracked too), tracked against untracked, with its frames/s.
+3. Process to process: `pickcell detect` over K 1280x720 PNG files against a script running the
    seed pipeline over the same files (best of 3, wall clock).
 """
 
@@ -164,6 +170,8 @@ def run_bench_vision(frames: int = 300, config: Path | None = None, files: int =
                     print(f"{name + ', ' + tag:44s} {med:10.2f} {p99:8.2f} {fps:9.1f}")
             cv2.setNumThreads(default_threads)
 
+        bench_tracking(frames)  # the fixed camera: tracked HSV pipelines on still scenes, one thread
+
         # ---- process to process
         cfg_path = tmp / "bench.toml"
         if config is not None:
@@ -206,3 +214,115 @@ def run_bench_vision(frames: int = 300, config: Path | None = None, files: int =
               f"ratio {t_ours / t_seed:.2f}x (target <= 1.3x)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- tracking
+
+
+def _stream(cfg, scenes: int, variants: int, frames: int, seed: int) -> list[np.ndarray]:
+    """`frames` frames: `scenes` random scenes in turn (frames // scenes each), each frame one of
+    `variants` renderings of its scene that differ by sensor noise only."""
+    from agent.vision.camera.synthetic import random_scene, render_scene
+
+    rng = np.random.default_rng(seed)
+    per = max(1, frames // scenes)
+    out: list[np.ndarray] = []
+    for k in range(scenes):
+        scene = random_scene(cfg, rng, 3)
+        imgs = [render_scene(cfg, scene, rng=np.random.default_rng([seed, k, v]))[0] for v in range(variants)]
+        out += [imgs[i % variants] for i in range(per)]
+    return out
+
+
+def _run_stream(fn, stream: list[np.ndarray]) -> list[float]:
+    out = []
+    for img in stream:
+        t0 = time.perf_counter()
+        fn(img)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench_tracking(frames: int = 300) -> None:
+    """The tracked HSV pipelines on streams of still scenes (see the module docstring), one thread."""
+    import tomllib
+
+    from agent.vision.camera.base import Frame
+    from agent.vision.pipeline import Pipeline
+    from agent.vision.tracking import TrackStats
+    from agent.vision.workspace import MarkerStats
+    from schemas.config import load_config, parse_config
+    from schemas.resources import example_config
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        print(f"tracking (fixed camera), 1 thread, {frames} frames per stream; ratio = ours / seed on the same frames:")
+        print(f"{'case':56s} {'median ms':>10s} {'p99 ms':>8s} {'frames/s':>9s} {'ratio p50/p99':>14s}")
+
+        def pipe_fn(pipe: Pipeline):
+            seq = [0]
+
+            def run(img, pipe=pipe, seq=seq):
+                seq[0] += 1
+                pipe.process(Frame(image_bgr=img, seq=seq[0], stamp_ns=seq[0], source="bench"))
+            return run
+
+        def row(name: str, t: list[float], base: list[float] | None = None) -> None:
+            med, p99, fps = _stats(t)
+            ratio = ""
+            if base is not None:
+                bmed, bp99, _ = _stats(base)
+                ratio = f"{med / bmed:6.2f} {p99 / bp99:6.2f}"
+            print(f"{name:56s} {med:10.2f} {p99:8.2f} {fps:9.1f} {ratio:>14s}")
+
+        for (w, h) in ((640, 480), (1280, 720)):
+            cfg = parse_config(tomllib.loads(_cfg_text(w, h)), "<bench>")
+            spec = cfg.objects[0]
+            ranges = [(np.array(r[:3], np.uint8), np.array(r[3:], np.uint8)) for r in spec.hsv]
+            kernel = np.ones((3, 3), np.uint8)
+            K = cfg.camera
+
+            def seed(img, ranges=ranges, kernel=kernel, K=K, spec=spec):
+                seed_pipeline(img, ranges, kernel, K.fx, K.fy, K.cx, K.cy, spec.width_m)
+
+            for label, scenes in (("still scene", 1), ("new scene every 30 frames", max(1, frames // 30))):
+                stream = _stream(cfg, scenes, 10, frames, seed=17 + w)
+                pipe = Pipeline(cfg)
+                _run_stream(pipe_fn(pipe), stream[:20])  # warm-up
+                pipe.reset()
+                pipe.tracker.stats = TrackStats()
+                _run_stream(seed, stream[:20])
+                ours_t, seed_t = _run_stream(pipe_fn(pipe), stream), _run_stream(seed, stream)
+                st = pipe.tracker.stats
+                row(f"seed pipeline, {w}x{h}, {label}", seed_t)
+                row(f"pickcell tracked, {w}x{h}, {label}", ours_t, seed_t)
+                print(f"{'':4s}(full searches {st.full_searches}, blobs re-measured {st.refined}, reused {st.reused})")
+
+        # the HSV workspace mode: ArUco markers + bars (config/workspace.example.toml), 1280x720
+        cfg = load_config(example_config("workspace.example.toml"))
+        stream = _stream(cfg, 1, 10, frames, seed=23)
+        spec = cfg.objects[0]
+        ranges = [(np.array(r[:3], np.uint8), np.array(r[3:], np.uint8)) for r in spec.hsv]
+        kernel = np.ones((3, 3), np.uint8)
+        K = cfg.camera
+
+        def seed_ws(img, ranges=ranges, kernel=kernel, K=K, spec=spec):
+            seed_pipeline(img, ranges, kernel, K.fx, K.fy, K.cx, K.cy, spec.width_m)
+
+        full, tracked = Pipeline(cfg, track=False), Pipeline(cfg)
+        for p in (full, tracked):
+            _run_stream(pipe_fn(p), stream[:20])
+            p.reset()
+        tracked.workspace.stats = MarkerStats()
+        seed_t = _run_stream(seed_ws, stream)
+        full_t = _run_stream(pipe_fn(full), stream)
+        tracked_t = _run_stream(pipe_fn(tracked), stream)
+        row(f"seed pipeline (no markers), {cfg.camera.width}x{cfg.camera.height} workspace scene", seed_t)
+        row("pickcell HSV workspace mode, untracked", full_t, seed_t)
+        row("pickcell HSV workspace mode, tracked (markers + blobs)", tracked_t, seed_t)
+        ms = tracked.workspace.stats
+        print(f"{'':4s}(marker full searches {ms.full_searches}, re-found {ms.refound}, reused {ms.reused}; "
+              f"tracked / untracked p50 {_stats(tracked_t)[0] / _stats(full_t)[0]:.2f})")
+    finally:
+        cv2.setNumThreads(threads)
