@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from schemas.errors import ConfigError
 
@@ -493,6 +493,14 @@ class CellConfig(Section):
     zenoh: ZenohConfig = ZenohConfig()
     limits: LimitsConfig = LimitsConfig()
     sim: SimConfig = SimConfig()
+    _source_path: Path | None = PrivateAttr(default=None)  # the file it was loaded from (set by load_config)
+
+    def resolve_path(self, path: str) -> Path:
+        """A path named in the config: a relative one is relative to the config file's folder."""
+        p = Path(path)
+        if p.is_absolute() or self._source_path is None:
+            return p
+        return self._source_path.parent / p
 
     @model_validator(mode="after")
     def _names(self) -> CellConfig:
@@ -581,5 +589,6 @@ def load_config(path: str | Path | None) -> CellConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config {p} is not valid TOML: {e}") from None
     cfg = parse_config(data, str(p))
+    cfg._source_path = p
     log.debug("loaded config %s: %s", p, cfg.model_dump_json())
     return cfg

@@ -32,7 +32,7 @@ class Pipeline:
 
     def __init__(self, cfg: CellConfig) -> None:
         self.cfg = cfg
-        self.detector = ColourDetector(cfg)
+        self.detector = ColourDetector(cfg) if cfg.detector.kind == "hsv" else None
         self.filter = TemporalFilter(cfg.filter)
         self.frame_id = "workspace" if cfg.workspace is not None else "camera"
         self.K = cfg.camera.camera_matrix()
@@ -42,6 +42,9 @@ class Pipeline:
             from agent.vision.workspace import WorkspaceLocator
 
             self.workspace = WorkspaceLocator(cfg)
+        self.learned = None
+        if cfg.detector.kind == "learned":
+            self.learned = _learned_detector(cfg, self.workspace)
         self.last_pose = None  # WorkspacePose of the last frame (workspace mode)
         self._labels = {o.name: i for i, o in enumerate(cfg.objects)}
 
@@ -54,6 +57,10 @@ class Pipeline:
 
     def measure(self, image_bgr: np.ndarray) -> list[Measurement]:
         """Detect and measure every configured object (no filter), best first."""
+        if self.learned is not None:
+            found = self.learned.measure(image_bgr)
+            self.last_pose = self.learned.last_pose
+            return sorted(found, key=lambda m: -m.confidence)
         cands = self.detector.find(image_bgr)
         if self.workspace is None:
             found = [self.detector.measure_camera(c) for c in cands]
@@ -72,13 +79,14 @@ class Pipeline:
         for m in ms:
             pos = geometry.apply_calibration(m.position_m, cal)
             obs.append(Observation(label=m.label, position_m=pos, yaw_rad=m.yaw_rad,
-                                   yaw_periodic=m.shape == "box"))
+                                   yaw_periodic=m.shape in ("box", "rod")))
         filtered = self.filter.update(frame.stamp_ns, obs)
         dets = []
         for m, f in zip(ms, filtered, strict=True):
             dets.append(Detection(label=m.label, position_m=f.position_m, yaw_rad=f.yaw_rad,
                                   confidence=m.confidence, settled=f.settled, pixel_box=m.pixel_box,
-                                  width_m=m.width_m, track_id=f.track_id))
+                                  width_m=m.width_m, height_m=getattr(m, "height_m", None),
+                                  track_id=f.track_id))
         return DetectionFrame(cell_id=self.cfg.cell.id, camera_id=self.cfg.camera.id, seq=max(frame.seq, 0),
                               stamp_ns=frame.stamp_ns, frame_id=self.frame_id, source=frame.source,
                               detections=tuple(dets))
@@ -129,4 +137,14 @@ class Pipeline:
         if np.any(pts[:, 2] <= 0):
             return (d.pixel_box.u, d.pixel_box.v), None
         px = geometry.project_camera_points(pts, self.K, self.dist)
-        return px[0], (px[1] if spec.resolved_shape == "box" else None)
+        return px[0], (px[1] if spec.resolved_shape in ("box", "rod") else None)
+
+
+def _learned_detector(cfg: CellConfig, locator):  # noqa: ANN202
+    """`[detector] kind = "learned"`: the rotated-box network (its model checked here, at start)."""
+    from agent.vision.learned.detector import LearnedDetector
+    from schemas.errors import ConfigError
+
+    if locator is None:
+        raise ConfigError('[detector] kind = "learned" needs a [workspace] table (the markers)')
+    return LearnedDetector(cfg, locator)

@@ -1,0 +1,363 @@
+"""Each box refined on the image edges inside it, and posed in the workspace frame.
+
+The network's box is coarse (a few mm). Here the part is measured on the camera image itself:
+lines across each expected edge are sampled from the image (bilinear, through the lens model) on
+the plane of the edge's height, the colour gradient magnitude along each line (all three channels:
+colour agnostic) gives the edge evidence, and the part's model is fitted to it, sub-pixel.
+
+Heights and walls (the table is the workspace plane z = 0; the camera centre C at height Hc):
+- bar (a box of height t): the top face's edges lie on z = t. On a side facing the camera's foot
+  the bottom edge shows too, displaced by δ = (C − X)·n · t / Hc outside the top edge (the wall
+  between them); the side's top edge is where the evidence G(e) + G(e + δ) is best. A rectangle
+  (centre, yaw, length, width) is fitted to the top edge points.
+- puck (a standing cylinder of height t): the same on radial lines; the bottom rim appears as a
+  circle shifted towards the foot; a circle is fitted to the top rim points.
+- rod (a cylinder of diameter d lying on its side): its two long silhouette lines are tangent to
+  the cylinder; on the plane z = d/2 of its axis their midline is the axis (to < 0.05 mm for this
+  geometry) and their distance gives the diameter. Its ends are the end discs: where the camera's
+  foot lies between the ends, an end's extreme point is the top of its disc (z = d); past an end,
+  the disc faces the camera and its bottom (z = 0) is the extreme, with the disc's top as a second
+  edge inside. The position is the middle of the top line (z = d), straight above the axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from agent.vision.learned.decode import Box, wrap_half
+from agent.vision.learned.rectify import project_workspace
+from schemas.config import ObjectSpec
+
+DS_M = 0.00025  # sample spacing along a line
+WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
+END_WIN_M = 0.008  # a rod's ends: the network's length is the least certain
+
+
+@dataclass(frozen=True)
+class Refined:
+    x_m: float
+    y_m: float
+    z_m: float  # the top (rod: the top line) above the workspace plane
+    yaw_rad: float  # the long axis, (−π/2, π/2]
+    length_m: float
+    width_m: float
+    edge_rms_m: float  # residual of the fit (quality)
+    refined: bool  # False: the edges did not support a fit, the network's box is reported
+
+
+class EdgeSampler:
+    """Samples the camera image at workspace points, and gradient profiles along lines."""
+
+    def __init__(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, K: np.ndarray, dist: np.ndarray) -> None:
+        self.img = image_bgr
+        self.T = T_camera_workspace
+        self.K, self.dist = K, dist
+        T_wc = np.linalg.inv(T_camera_workspace)
+        self.C = T_wc[:3, 3]
+
+    def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
+        """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
+        shape = xy.shape[:-1]
+        pts = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), z_m)], axis=1)
+        uv = project_workspace(pts, self.T, self.K, self.dist).astype(np.float32)
+        out = cv2.remap(self.img, uv[None, :, 0], uv[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(*shape, 3).astype(np.float32)
+
+    def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float) -> np.ndarray:
+        """Colour gradient magnitude along lines origin + s·dir: (n_lines, len(s)) per metre of s."""
+        dirs = np.broadcast_to(dirs, origins.shape)
+        pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
+        v = self.colours(pts, z_m)
+        v = cv2.GaussianBlur(v.reshape(v.shape[0], v.shape[1], 3), (5, 1), 1.0)
+        g = np.zeros(v.shape[:2], np.float32)
+        d = (v[:, 2:] - v[:, :-2]) / (2 * (s[1] - s[0]))
+        g[:, 1:-1] = np.sqrt(np.sum(d * d, axis=2))
+        return g
+
+
+def _pick(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray | float, prior_weight: float = 0.1
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per line, the top-edge position e (from the candidates `e`) that best explains the evidence:
+    G(e) plus G(e + δ) where δ > 0 (a visible wall's bottom edge), with a mild pull towards e = 0.
+    Returns (e_best (n_lines,), strength (n_lines,)). Sub-sample by a parabola through the best."""
+    n = g.shape[0]
+    delta = np.broadcast_to(np.asarray(delta, float), (n,))
+    best = np.empty(n)
+    strength = np.empty(n)
+    for i in range(n):
+        score = np.interp(e, s, g[i])
+        if delta[i] > DS_M:
+            score = score + np.interp(e + delta[i], s, g[i])
+        top = float(score.max()) if score.size else 0.0
+        score = score - prior_weight * top * np.abs(e) / max(abs(e).max(), 1e-9)
+        k = int(np.argmax(score))
+        off = 0.0
+        if 0 < k < len(e) - 1:
+            a, b, c = score[k - 1], score[k], score[k + 1]
+            den = a - 2 * b + c
+            if den < 0:
+                off = 0.5 * (a - c) / den
+        best[i] = e[k] + off * (e[1] - e[0])
+        strength[i] = top
+    return best, strength
+
+
+def _robust(res: np.ndarray) -> np.ndarray:
+    """Tukey-like weights from residuals (scale: the median absolute residual, at least 0.1 mm)."""
+    sc = max(1.4826 * float(np.median(np.abs(res))), 1e-4)
+    r = res / (4.0 * sc)
+    return np.where(np.abs(r) < 1, (1 - r * r) ** 2, 0.0)
+
+
+# ----------------------------------------------------------------------------- bar
+
+
+def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
+               iterations: int = 2) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        s = np.arange(-win - 0.012, win + 0.012 + DS_M / 2, DS_M)
+        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        c = np.array([cx, cy])
+        pts, nrm, side_of = [], [], []
+        for k, (n, half, tang, half_t) in enumerate(((u, length / 2, v, width / 2), (-u, length / 2, v, width / 2),
+                                                     (v, width / 2, u, length / 2), (-v, width / 2, u, length / 2))):
+            m = max(4, int(round(2 * half_t * 0.8 / 0.002)))
+            a = np.linspace(-0.75, 0.75, m) * half_t
+            edge = c + n * half + a[:, None] * tang
+            g = sp.gradient(edge, n, s, t_m)
+            delta = ((C[:2] - edge) @ n) * t_m / Hc
+            best, strength = _pick(g, s, e, np.maximum(delta, 0.0))
+            ok = strength > 0.25 * float(np.median(strength)) if strength.size else strength > 0
+            p = edge + best[:, None] * n
+            pts.append(p[ok])
+            nrm.append(np.repeat(n[None], ok.sum(), 0))
+            side_of += [k] * int(ok.sum())
+        P = np.concatenate(pts)
+        if len(P) < 8:
+            return None
+        side_of = np.array(side_of)
+        # Gauss-Newton on (cx, cy, yaw, half_length, half_width); residual = (P − c)·n_k − half_k
+        x = np.array([cx, cy, yaw, length / 2, width / 2])
+        w = np.ones(len(P))
+        for _it in range(6):
+            uu = np.array([math.cos(x[2]), math.sin(x[2])])
+            vv = np.array([-uu[1], uu[0]])
+            sign = np.where(side_of % 2 == 0, 1.0, -1.0)
+            n = np.where((side_of < 2)[:, None], uu[None] * sign[:, None], vv[None] * sign[:, None])
+            dn = np.where((side_of < 2)[:, None], vv[None] * sign[:, None], -uu[None] * sign[:, None])
+            d = P - x[:2]
+            half = np.where(side_of < 2, x[3], x[4])
+            r = np.einsum("ij,ij->i", d, n) - half
+            J = np.zeros((len(P), 5))
+            J[:, 0:2] = -n
+            J[:, 2] = np.einsum("ij,ij->i", d, dn)
+            J[:, 3] = -(side_of < 2).astype(float)
+            J[:, 4] = -(side_of >= 2).astype(float)
+            w = _robust(r)
+            Jw = J * w[:, None]
+            try:
+                dx = np.linalg.solve(Jw.T @ J + 1e-12 * np.eye(5), -Jw.T @ r)
+            except np.linalg.LinAlgError:
+                return None
+            x = x + dx
+            if np.abs(dx).max() < 1e-7:
+                break
+        rms = float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1)))
+        cx, cy, yaw, length, width = x[0], x[1], x[2], 2 * x[3], 2 * x[4]
+        if not (length > 0 and width > 0):
+            return None
+    if width > length:
+        length, width, yaw = width, length, yaw + math.pi / 2
+    return Refined(float(cx), float(cy), t_m, wrap_half(yaw), float(length), float(width), rms, True)
+
+
+# ----------------------------------------------------------------------------- puck
+
+
+def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, iterations: int = 2,
+                n_angles: int = 64) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    phi = np.arange(n_angles) * (2 * math.pi / n_angles)
+    nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        s = np.arange(-win - 0.015, win + 0.015 + DS_M / 2, DS_M)
+        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
+        c = np.array([cx, cy])
+        edge = c + radius * nrm
+        g = sp.gradient(edge, nrm, s, t_m)
+        # the bottom rim seen on the top's plane: centre shifted towards the foot, radius shrunk
+        D = -(c - C[:2]) * t_m / Hc
+        rb = radius * (Hc - t_m) / Hc
+        nd = nrm @ D
+        disc = nd * nd - D @ D + rb * rb
+        sb = nd + np.sqrt(np.maximum(disc, 0.0))
+        delta = np.where(disc > 0, sb - radius, 0.0)
+        best, strength = _pick(g, s, e, np.maximum(delta, 0.0))
+        ok = strength > 0.25 * float(np.median(strength))
+        P = (edge + best[:, None] * nrm)[ok]
+        if len(P) < 12:
+            return None
+        x = np.array([cx, cy, radius])
+        w = np.ones(len(P))
+        for _it in range(8):
+            d = P - x[:2]
+            dist = np.hypot(d[:, 0], d[:, 1])
+            r = dist - x[2]
+            J = np.column_stack([-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(P))])
+            w = _robust(r)
+            Jw = J * w[:, None]
+            try:
+                dx = np.linalg.solve(Jw.T @ J + 1e-12 * np.eye(3), -Jw.T @ r)
+            except np.linalg.LinAlgError:
+                return None
+            x = x + dx
+            if np.abs(dx).max() < 1e-7:
+                break
+        rms = float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1)))
+        cx, cy, radius = x
+        if radius <= 0:
+            return None
+    return Refined(float(cx), float(cy), t_m, 0.0, 2 * float(radius), 2 * float(radius), rms, True)
+
+
+# ----------------------------------------------------------------------------- rod
+
+
+def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]:
+    """The two silhouette lines' offsets on the axis plane, for a camera at lateral offset a and height
+    b above the axis (cross-section): roots of s²(b² − r²) + 2 a r² s − r²(a² + b²) = 0."""
+    A = b * b - r * r
+    disc = a * a * r * r + A * (a * a + b * b)
+    q = r * math.sqrt(max(disc, 0.0))
+    return (-a * r * r - q) / A, (-a * r * r + q) / A
+
+
+def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
+               iterations: int = 2) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
+        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
+        end_win = END_WIN_M if it == 0 else WIN_M[-1]
+        r = diameter / 2
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        c = np.array([cx, cy])
+        lat_C = float((C[:2] - c) @ v)
+        ax_C = float((C[:2] - c) @ u)
+        b = Hc - r
+        s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, b)
+        # --- the long sides, on the axis plane z = r
+        m = max(6, int(round(length * 0.8 / 0.002)))
+        a = np.linspace(-0.8, 0.8, m) * length / 2
+        base = c + a[:, None] * u
+        g_hi = sp.gradient(base + s_hi * v, v, s, r)
+        g_lo = sp.gradient(base + s_lo * v, -v, s, r)
+        e_hi, st_hi = _pick(g_hi, s, e, 0.0)
+        e_lo, st_lo = _pick(g_lo, s, e, 0.0)
+        ok = (st_hi > 0.25 * np.median(st_hi)) & (st_lo > 0.25 * np.median(st_lo))
+        if ok.sum() < 4:
+            return None
+        hi = s_hi + e_hi[ok]
+        lo = s_lo - e_lo[ok]
+        mid = 0.5 * (hi + lo)
+        wid = hi - lo
+        # axis line: lateral = p0 + slope·a (robust), diameter from the silhouettes' separation
+        A = np.column_stack([np.ones(ok.sum()), a[ok]])
+        wts = np.ones(ok.sum())
+        for _it in range(4):
+            coef = np.linalg.lstsq(A * wts[:, None], mid * wts, rcond=None)[0]
+            wts = _robust(mid - A @ coef)
+        rms = float(np.sqrt(np.sum(wts * (mid - A @ coef) ** 2) / max(wts.sum(), 1)))
+        width_seen = float(np.median(wid[wts > 0])) if np.any(wts > 0) else float(np.median(wid))
+        mid0 = 0.5 * sum(_rod_silhouette_offsets(r, lat_C, b))
+        c = c + (coef[0] - mid0) * v
+        yaw = yaw + math.atan(coef[1])
+        # diameter: solve width(r) = width_seen (a fixed point; width ≈ 2r·sqrt(a² + b²)/b)
+        for _k in range(3):
+            lo_r, hi_r = _rod_silhouette_offsets(r, lat_C, Hc - r)
+            r = r * width_seen / max(hi_r - lo_r, 1e-6)
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        lat_C = float((C[:2] - c) @ v)
+        ax_C = float((C[:2] - c) @ u)
+        # --- the ends, along the axis on the plane z = r
+        k_top = (Hc - r) / (Hc - 2 * r)
+        k_bot = (Hc - r) / Hc
+        tip_lat = -lat_C * (k_top - 1.0)
+        lats = tip_lat + np.linspace(-0.3, 0.3, 5) * r
+        se = np.arange(-end_win - 0.004, end_win + 0.004 + DS_M / 2, DS_M)
+        ends = []
+        for sign in (1.0, -1.0):
+            A_est = sign * length / 2
+            cand = A_est + sign * np.arange(-end_win, end_win + DS_M / 4, DS_M / 2)
+            far = sign * (A_est - ax_C) > 0  # the camera's foot lies inside this end
+            a_top = ax_C + (cand - ax_C) * k_top
+            a_bot = ax_C + (cand - ax_C) * k_bot
+            a_ref = ax_C + (A_est - ax_C) * (k_top if far else k_bot)
+            origins = c + a_ref * u + lats[:, None] * v
+            g = sp.gradient(origins, sign * u, se, r).mean(axis=0)
+            pos_top = sign * (a_top - a_ref)
+            pos_bot = sign * (a_bot - a_ref)
+            score = np.interp(pos_top, se, g) if far else np.interp(pos_top, se, g) + np.interp(pos_bot, se, g)
+            top = float(score.max())
+            score = score - 0.1 * top * np.abs(cand - A_est) / end_win
+            kbest = int(np.argmax(score))
+            off = 0.0
+            if 0 < kbest < len(cand) - 1:
+                aa, bb, cc = score[kbest - 1], score[kbest], score[kbest + 1]
+                den = aa - 2 * bb + cc
+                if den < 0:
+                    off = 0.5 * (aa - cc) / den
+            ends.append(cand[kbest] + off * (cand[1] - cand[0]))
+        a_plus, a_minus = ends
+        c = c + 0.5 * (a_plus + a_minus) * u
+        length = a_plus - a_minus
+        diameter = 2 * r
+        cx, cy = float(c[0]), float(c[1])
+        if not (length > 0 and diameter > 0):
+            return None
+    return Refined(cx, cy, diameter, wrap_half(yaw), float(length), float(diameter), rms, True)
+
+
+# ----------------------------------------------------------------------------- dispatch
+
+
+def seen_height_m(spec: ObjectSpec) -> float:
+    """The height whose parallax the rectified image shows: the top face; a rod's axis."""
+    return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
+
+
+def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
+    """The part measured on the image; the network's box (parallax removed) if the edges fail."""
+    C, Hc = sp.C, sp.C[2]
+    h = seen_height_m(spec)
+    k = (Hc - h) / Hc  # the rectified plane z = 0 -> the plane z = h, along rays from C
+    cx, cy = C[0] + (box.x_m - C[0]) * k, C[1] + (box.y_m - C[1]) * k
+    length, width = box.length_m * k, box.width_m * k
+    shape = spec.resolved_shape
+    out = None
+    if shape == "rod":
+        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width)
+    elif shape == "cylinder":
+        out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m)
+    else:
+        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m)
+    if out is None or not all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad)) \
+            or math.hypot(out.x_m - cx, out.y_m - cy) > 0.5 * max(width, 0.005) + 0.006:
+        top = spec.thickness_m
+        return Refined(float(cx), float(cy), top, box.yaw_rad, float(length), float(width), math.nan, False)
+    return out
