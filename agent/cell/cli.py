@@ -422,6 +422,27 @@ def bench_mock_ur(
     raise typer.Exit(run_bench_mock_ur(duration_s, host, clients, rate_hz, json_out=json_out))
 
 
+# ----------------------------------------------------------------------------- train (learned detector)
+
+train_app = typer.Typer(no_args_is_help=True, help="Train models (needs the [train] extra: torch, onnx).")
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("detector")
+def train_detector(
+    out: Annotated[Path, typer.Option("--out", "-o", help="The ONNX file to write (the model card goes beside it).")],
+    config: ConfigOpt = None,
+    images: Annotated[int, typer.Option(help="Rendered training scenes.")] = 1600,
+    epochs: Annotated[int, typer.Option(help="Passes over them.")] = 24,
+    seed: Annotated[int, typer.Option(help="Seed of the scenes, the augmentation and the weights.")] = 0,
+    eval_images: Annotated[int, typer.Option("--eval-images", help="Held-out scenes for the model card.")] = 60,
+) -> None:
+    """Render scenes, train the rotated-box detector, export ONNX, evaluate held out, write the model card."""
+    from agent.vision.train_cmd import run_train_detector
+
+    run_train_detector(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images)
+
+
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:

@@ -155,3 +155,34 @@ def targets(boxes: list[PixelBox], n_classes: int, out_h: int, out_w: int, strid
         wts[0][take] = g[take]
         wts[1][take] = 0.0 if b.shape == "cylinder" else g[take]
     return heat, reg, wts
+
+
+# ----------------------------------------------------------------------------- held-out scenes
+
+
+def _eval_work(args):
+    from agent.vision.camera.scene import render_random
+
+    cfg, seed = args
+    img, truth = render_random(cfg, np.random.default_rng(seed))
+    return img, [(o.label, o.shape, tuple(o.position_table_m), float(o.yaw_table_rad), float(o.length_m),
+                  float(o.width_m)) for o in truth.objects]
+
+
+def render_scenes(cfg: CellConfig, seeds: list[int], workers: int = 2, progress: Callable[[int], None] | None = None):
+    """Camera images of random scenes and their truth (label, shape, top centre, yaw, length, width)."""
+    jobs = [(cfg, s) for s in seeds]
+    if workers <= 1:
+        out = []
+        for j in jobs:
+            out.append(_eval_work(j))
+            if progress:
+                progress(1)
+        return out
+    out = []
+    with mp.get_context("spawn").Pool(workers) as pool:
+        for r in pool.imap(_eval_work, jobs, chunksize=2):
+            out.append(r)
+            if progress:
+                progress(1)
+    return out

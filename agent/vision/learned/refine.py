@@ -72,11 +72,22 @@ class EdgeSampler:
         dirs = np.broadcast_to(dirs, origins.shape)
         pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
         v = self.colours(pts, z_m)
-        v = cv2.GaussianBlur(v.reshape(v.shape[0], v.shape[1], 3), (5, 1), 1.0)
+        # derivative of a [1, 2, 1]-smoothed profile: [1, 2, 0, -2, -1] / 4 over 2 samples (per metre)
+        d = (v[:, 4:] + 2 * v[:, 3:-1] - 2 * v[:, 1:-3] - v[:, :-4]) / (8 * (s[1] - s[0]))
         g = np.zeros(v.shape[:2], np.float32)
-        d = (v[:, 2:] - v[:, :-2]) / (2 * (s[1] - s[0]))
-        g[:, 1:-1] = np.sqrt(np.sum(d * d, axis=2))
+        g[:, 2:-2] = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
         return g
+
+
+def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Row-wise linear interpolation of g (n, len(s)) on the uniform grid s at x (n, m); 0 outside."""
+    f = (x - s[0]) / (s[1] - s[0])
+    i0 = np.clip(np.floor(f).astype(np.intp), 0, len(s) - 2)
+    t = f - i0
+    a = np.take_along_axis(g, i0, axis=1)
+    b = np.take_along_axis(g, i0 + 1, axis=1)
+    v = a + (b - a) * t
+    return np.where((f >= 0) & (f <= len(s) - 1), v, 0.0)
 
 
 def _pick(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray | float, prior_weight: float = 0.1
@@ -86,24 +97,74 @@ def _pick(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray | float
     Returns (e_best (n_lines,), strength (n_lines,)). Sub-sample by a parabola through the best."""
     n = g.shape[0]
     delta = np.broadcast_to(np.asarray(delta, float), (n,))
-    best = np.empty(n)
-    strength = np.empty(n)
-    for i in range(n):
-        score = np.interp(e, s, g[i])
-        if delta[i] > DS_M:
-            score = score + np.interp(e + delta[i], s, g[i])
-        top = float(score.max()) if score.size else 0.0
-        score = score - prior_weight * top * np.abs(e) / max(abs(e).max(), 1e-9)
-        k = int(np.argmax(score))
-        off = 0.0
-        if 0 < k < len(e) - 1:
-            a, b, c = score[k - 1], score[k], score[k + 1]
-            den = a - 2 * b + c
-            if den < 0:
-                off = 0.5 * (a - c) / den
-        best[i] = e[k] + off * (e[1] - e[0])
-        strength[i] = top
-    return best, strength
+    ee = np.broadcast_to(e[None, :], (n, len(e)))
+    score = _interp_rows(g, s, ee)
+    wall = delta > DS_M
+    if np.any(wall):
+        score[wall] += _interp_rows(g[wall], s, ee[wall] + delta[wall, None])
+    top = score.max(axis=1)
+    score = score - prior_weight * top[:, None] * np.abs(e)[None, :] / max(float(np.abs(e).max()), 1e-9)
+    k = np.argmax(score, axis=1)
+    kk = np.clip(k, 1, len(e) - 2)
+    rows = np.arange(n)
+    a, b, c = score[rows, kk - 1], score[rows, kk], score[rows, kk + 1]
+    den = a - 2 * b + c
+    off = np.where((k == kk) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
+    return e[k] + np.clip(off, -1, 1) * (e[1] - e[0]), top
+
+
+def _scores(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Per line, the evidence for the top edge at each offset of `e`: G(e), plus G(e + δ) where a
+    wall shows (δ > 0): (n_lines, len(e))."""
+    n = g.shape[0]
+    ee = np.broadcast_to(e[None, :], (n, len(e)))
+    score = _interp_rows(g, s, ee)
+    wall = delta > DS_M
+    if np.any(wall):
+        score[wall] += _interp_rows(g[wall], s, ee[wall] + delta[wall, None])
+    return score
+
+
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    den = a - 2 * b + c
+    return np.clip(np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
+
+
+def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
+                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Opposite edges together: line i of side a and line i of side b (outward offsets e_a, e_b
+    from the current estimate) are e_a = m_i + h, e_b = −m_i + h, with one size change h in
+    [h_lo, h_hi] for all lines (the part's size is known within its tolerance) and a shift m_i per
+    line. The weaker edge of a pair is held by the stronger one and the size.
+    Returns (e_a, e_b, strength_a, strength_b)."""
+    de = DS_M / 2
+    M = int(round(win / de))
+    H0, H1 = int(math.floor(h_lo / de)), int(math.ceil(h_hi / de))
+    if H1 < H0:
+        H0, H1 = H1, H0
+    R = M + max(abs(H0), abs(H1)) + 1
+    e = np.arange(-R, R + 1) * de
+    Sa = _scores(ga, s, e, delta_a)
+    Sb = _scores(gb, s, e, delta_b)
+    km = np.arange(-M, M + 1)
+    kh = np.arange(H0, H1 + 1)
+    ia = R + km[None, :] + kh[:, None]
+    ib = R - km[None, :] + kh[:, None]
+    tot = Sa[:, ia] + Sb[:, ib]  # (n, nh, nm)
+    top = tot.max(axis=(1, 2))
+    tot = tot - prior_weight * top[:, None, None] * (np.abs(km) / max(M, 1))[None, None, :]
+    best_m = tot.max(axis=2)  # (n, nh)
+    total = best_m.sum(axis=0)
+    j = int(np.argmax(total))
+    h = kh[j] + (float(_parabola(total[j - 1], total[j], total[j + 1])) if 0 < j < len(kh) - 1 else 0.0)
+    row = tot[:, j, :]
+    k = np.argmax(row, axis=1)
+    kk = np.clip(k, 1, len(km) - 2)
+    n = np.arange(len(k))
+    m = km[k] + np.where(k == kk, _parabola(row[n, kk - 1], row[n, kk], row[n, kk + 1]), 0.0)
+    ea, eb = (m + h) * de, (-m + h) * de
+    return ea, eb, Sa.max(axis=1), Sb.max(axis=1)
 
 
 def _robust(res: np.ndarray) -> np.ndarray:
@@ -116,62 +177,80 @@ def _robust(res: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- bar
 
 
+def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, float] | None:
+    """Robust (Tukey-weighted) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
+    r = w = None
+    for _ in range(iterations):
+        r, J = residual_jac(x)
+        w = _robust(r)
+        Jw = J * w[:, None]
+        A = Jw.T @ J
+        if w.sum() < J.shape[1] + 2:
+            return None
+        try:
+            dx = np.linalg.solve(A + 1e-12 * np.eye(len(x)), -Jw.T @ r)
+        except np.linalg.LinAlgError:
+            return None
+        x = x + dx
+        if np.abs(dx).max() < 1e-7:
+            break
+    r, _ = residual_jac(x)
+    w = _robust(r)
+    return x, float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1.0)))
+
+
+def _strong(strength: np.ndarray) -> np.ndarray:
+    return strength > 0.25 * float(np.median(strength))
+
+
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               iterations: int = 2) -> Refined | None:
+               nominal: tuple[float, float], iterations: int = 2) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
         win = WIN_M[min(it, len(WIN_M) - 1)]
-        s = np.arange(-win - 0.012, win + 0.012 + DS_M / 2, DS_M)
-        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
         c = np.array([cx, cy])
-        pts, nrm, side_of = [], [], []
-        for k, (n, half, tang, half_t) in enumerate(((u, length / 2, v, width / 2), (-u, length / 2, v, width / 2),
-                                                     (v, width / 2, u, length / 2), (-v, width / 2, u, length / 2))):
-            m = max(4, int(round(2 * half_t * 0.8 / 0.002)))
+        pts, side_l = [], []
+        for k, (n, half, tang, half_t, m, nom_half) in enumerate(
+                ((u, length / 2, v, width / 2, 6, nominal[0] / 2), (v, width / 2, u, length / 2, 12, nominal[1] / 2))):
             a = np.linspace(-0.75, 0.75, m) * half_t
-            edge = c + n * half + a[:, None] * tang
-            g = sp.gradient(edge, n, s, t_m)
-            delta = ((C[:2] - edge) @ n) * t_m / Hc
-            best, strength = _pick(g, s, e, np.maximum(delta, 0.0))
-            ok = strength > 0.25 * float(np.median(strength)) if strength.size else strength > 0
-            p = edge + best[:, None] * n
-            pts.append(p[ok])
-            nrm.append(np.repeat(n[None], ok.sum(), 0))
-            side_of += [k] * int(ok.sum())
-        P = np.concatenate(pts)
-        if len(P) < 8:
+            Oa = c + n * half + a[:, None] * tang
+            Ob = c - n * half + a[:, None] * tang
+            da = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0)
+            db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
+            s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
+            g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
+                            s, t_m)
+            ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
+            oka, okb = _strong(sa), _strong(sb)
+            pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
+            side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
+        P, side = np.concatenate(pts), np.array(side_l)
+        if len(P) < 8 or len(set(side.tolist())) < 3:
             return None
-        side_of = np.array(side_of)
-        # Gauss-Newton on (cx, cy, yaw, half_length, half_width); residual = (P − c)·n_k − half_k
-        x = np.array([cx, cy, yaw, length / 2, width / 2])
-        w = np.ones(len(P))
-        for _it in range(6):
+        sign = np.where(side % 2 == 0, 1.0, -1.0)[:, None]
+        along = (side < 2)[:, None]
+        J = np.zeros((len(P), 5))
+        J[:, 3] = -(side < 2).astype(float)
+        J[:, 4] = -(side >= 2).astype(float)
+
+        def rj(x, P=P, sign=sign, along=along, J=J, side=side):
             uu = np.array([math.cos(x[2]), math.sin(x[2])])
             vv = np.array([-uu[1], uu[0]])
-            sign = np.where(side_of % 2 == 0, 1.0, -1.0)
-            n = np.where((side_of < 2)[:, None], uu[None] * sign[:, None], vv[None] * sign[:, None])
-            dn = np.where((side_of < 2)[:, None], vv[None] * sign[:, None], -uu[None] * sign[:, None])
+            n = np.where(along, uu, vv) * sign
+            dn = np.where(along, vv, -uu) * sign
             d = P - x[:2]
-            half = np.where(side_of < 2, x[3], x[4])
-            r = np.einsum("ij,ij->i", d, n) - half
-            J = np.zeros((len(P), 5))
+            r = np.einsum("ij,ij->i", d, n) - np.where(side < 2, x[3], x[4])
             J[:, 0:2] = -n
             J[:, 2] = np.einsum("ij,ij->i", d, dn)
-            J[:, 3] = -(side_of < 2).astype(float)
-            J[:, 4] = -(side_of >= 2).astype(float)
-            w = _robust(r)
-            Jw = J * w[:, None]
-            try:
-                dx = np.linalg.solve(Jw.T @ J + 1e-12 * np.eye(5), -Jw.T @ r)
-            except np.linalg.LinAlgError:
-                return None
-            x = x + dx
-            if np.abs(dx).max() < 1e-7:
-                break
-        rms = float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1)))
+            return r, J
+
+        fit = _gauss_newton(rj, np.array([cx, cy, yaw, length / 2, width / 2]))
+        if fit is None:
+            return None
+        x, rms = fit
         cx, cy, yaw, length, width = x[0], x[1], x[2], 2 * x[3], 2 * x[4]
         if not (length > 0 and width > 0):
             return None
@@ -184,48 +263,42 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
 
 
 def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, iterations: int = 2,
-                n_angles: int = 64) -> Refined | None:
+                n_angles: int = 40) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     phi = np.arange(n_angles) * (2 * math.pi / n_angles)
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     rms = 0.0
     for it in range(iterations):
         win = WIN_M[min(it, len(WIN_M) - 1)]
-        s = np.arange(-win - 0.015, win + 0.015 + DS_M / 2, DS_M)
-        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
         c = np.array([cx, cy])
         edge = c + radius * nrm
-        g = sp.gradient(edge, nrm, s, t_m)
         # the bottom rim seen on the top's plane: centre shifted towards the foot, radius shrunk
         D = -(c - C[:2]) * t_m / Hc
         rb = radius * (Hc - t_m) / Hc
         nd = nrm @ D
         disc = nd * nd - D @ D + rb * rb
-        sb = nd + np.sqrt(np.maximum(disc, 0.0))
-        delta = np.where(disc > 0, sb - radius, 0.0)
-        best, strength = _pick(g, s, e, np.maximum(delta, 0.0))
-        ok = strength > 0.25 * float(np.median(strength))
+        delta = np.maximum(np.where(disc > 0, nd + np.sqrt(np.maximum(disc, 0.0)) - radius, 0.0), 0.0)
+        s = np.arange(-win - 0.001, win + float(delta.max()) + 0.001 + DS_M / 2, DS_M)
+        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
+        best, strength = _pick(sp.gradient(edge, nrm, s, t_m), s, e, delta)
+        ok = _strong(strength)
         P = (edge + best[:, None] * nrm)[ok]
         if len(P) < 12:
             return None
-        x = np.array([cx, cy, radius])
-        w = np.ones(len(P))
-        for _it in range(8):
+        J = np.empty((len(P), 3))
+        J[:, 2] = -1.0
+
+        def rj(x, P=P, J=J):
             d = P - x[:2]
-            dist = np.hypot(d[:, 0], d[:, 1])
-            r = dist - x[2]
-            J = np.column_stack([-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(P))])
-            w = _robust(r)
-            Jw = J * w[:, None]
-            try:
-                dx = np.linalg.solve(Jw.T @ J + 1e-12 * np.eye(3), -Jw.T @ r)
-            except np.linalg.LinAlgError:
-                return None
-            x = x + dx
-            if np.abs(dx).max() < 1e-7:
-                break
-        rms = float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1)))
-        cx, cy, radius = x
+            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+            J[:, 0] = -d[:, 0] / dist
+            J[:, 1] = -d[:, 1] / dist
+            return dist - x[2], J
+
+        fit = _gauss_newton(rj, np.array([cx, cy, radius]))
+        if fit is None:
+            return None
+        (cx, cy, radius), rms = fit
         if radius <= 0:
             return None
     return Refined(float(cx), float(cy), t_m, 0.0, 2 * float(radius), 2 * float(radius), rms, True)
@@ -244,7 +317,7 @@ def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
-               iterations: int = 2) -> Refined | None:
+               nominal_d: float, iterations: int = 2) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
@@ -261,14 +334,17 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         b = Hc - r
         s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, b)
         # --- the long sides, on the axis plane z = r
-        m = max(6, int(round(length * 0.8 / 0.002)))
+        m = 16
         a = np.linspace(-0.8, 0.8, m) * length / 2
         base = c + a[:, None] * u
-        g_hi = sp.gradient(base + s_hi * v, v, s, r)
-        g_lo = sp.gradient(base + s_lo * v, -v, s, r)
-        e_hi, st_hi = _pick(g_hi, s, e, 0.0)
-        e_lo, st_lo = _pick(g_lo, s, e, 0.0)
-        ok = (st_hi > 0.25 * np.median(st_hi)) & (st_lo > 0.25 * np.median(st_lo))
+        g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
+                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r)
+        half_now = (s_hi - s_lo) / 2
+        lo_n, hi_n = (_rod_silhouette_offsets(nominal_d / 2 * f, lat_C, Hc - nominal_d / 2 * f) for f in (0.94, 1.06))
+        zero = np.zeros(m)
+        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win,
+                                               (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now)
+        ok = _strong(st_hi) & _strong(st_lo)
         if ok.sum() < 4:
             return None
         hi = s_hi + e_hi[ok]
@@ -351,11 +427,12 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
     shape = spec.resolved_shape
     out = None
     if shape == "rod":
-        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width)
+        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m)
     else:
-        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m)
+        nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
+        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)
     if out is None or not all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad)) \
             or math.hypot(out.x_m - cx, out.y_m - cy) > 0.5 * max(width, 0.005) + 0.006:
         top = spec.thickness_m

@@ -115,7 +115,7 @@ def train(samples: list[tuple[np.ndarray, list[PixelBox]]], n_classes: int, epoc
             loss.backward()
             opt.step()
             sched.step()
-            run += float(loss)
+            run += float(loss.detach())
             if bar:
                 bar.update(1, f"epoch {ep + 1}/{epochs} loss {run / (b + 1):.3f}")
         losses.append(run / steps_per_epoch)
