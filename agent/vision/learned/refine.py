@@ -35,6 +35,7 @@ from schemas.config import ObjectSpec
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
 END_WIN_M = 0.008  # a rod's ends: the network's length is the least certain
+REFINE_ITERATIONS = int(__import__("os").environ.get("PICKCELL_REFINE_IT", "2"))
 
 
 @dataclass(frozen=True)
@@ -131,13 +132,14 @@ def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
-                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1
+                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1, size_bias: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Opposite edges together: line i of side a and line i of side b (outward offsets e_a, e_b
     from the current estimate) are e_a = m_i + h, e_b = −m_i + h, with one size change h in
     [h_lo, h_hi] for all lines (the part's size is known within its tolerance) and a shift m_i per
-    line. The weaker edge of a pair is held by the stronger one and the size.
-    Returns (e_a, e_b, strength_a, strength_b)."""
+    line. The weaker edge of a pair is held by the stronger one and the size. `size_bias` favours
+    the larger sizes of the range (a rod's silhouette is its outermost edge; its shading and
+    highlight make edges inside). Returns (e_a, e_b, strength_a, strength_b)."""
     de = DS_M / 2
     M = int(round(win / de))
     H0, H1 = int(math.floor(h_lo / de)), int(math.ceil(h_hi / de))
@@ -154,6 +156,8 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     tot = Sa[:, ia] + Sb[:, ib]  # (n, nh, nm)
     top = tot.max(axis=(1, 2))
     tot = tot - prior_weight * top[:, None, None] * (np.abs(km) / max(M, 1))[None, None, :]
+    if size_bias:
+        tot = tot + size_bias * top[:, None, None] * ((kh - kh.min()) / max(int(kh.max() - kh.min()), 1))[None, :, None]
     best_m = tot.max(axis=2)  # (n, nh)
     total = best_m.sum(axis=0)
     j = int(np.argmax(total))
@@ -167,22 +171,31 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     return ea, eb, Sa.max(axis=1), Sb.max(axis=1)
 
 
-def _robust(res: np.ndarray) -> np.ndarray:
-    """Tukey-like weights from residuals (scale: the median absolute residual, at least 0.1 mm)."""
-    sc = max(1.4826 * float(np.median(np.abs(res))), 1e-4)
-    r = res / (4.0 * sc)
-    return np.where(np.abs(r) < 1, (1 - r * r) ** 2, 0.0)
+def _robust(res: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+    """Tukey weights from residuals, per group (a side of a rectangle): each group's residuals about
+    its own median, scaled by their median absolute deviation (at least 0.1 mm)."""
+    if groups is None:
+        groups = np.zeros(len(res), np.intp)
+    w = np.zeros(len(res))
+    for g in np.unique(groups):
+        sel = groups == g
+        r = res[sel] - np.median(res[sel])
+        sc = max(1.4826 * float(np.median(np.abs(r))), 1e-4)
+        q = r / (4.0 * sc)
+        w[sel] = np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
+    return w
 
 
 # ----------------------------------------------------------------------------- bar
 
 
-def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, float] | None:
-    """Robust (Tukey-weighted) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
+def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, float] | None:
+    """Robust (Tukey-weighted per group) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
     r = w = None
     for _ in range(iterations):
         r, J = residual_jac(x)
-        w = _robust(r)
+        w = _robust(r, groups)
         Jw = J * w[:, None]
         A = Jw.T @ J
         if w.sum() < J.shape[1] + 2:
@@ -195,7 +208,7 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4) -> tuple[np.
         if np.abs(dx).max() < 1e-7:
             break
     r, _ = residual_jac(x)
-    w = _robust(r)
+    w = _robust(r, groups)
     return x, float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1.0)))
 
 
@@ -204,7 +217,7 @@ def _strong(strength: np.ndarray) -> np.ndarray:
 
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               nominal: tuple[float, float], iterations: int = 2) -> Refined | None:
+               nominal: tuple[float, float], iterations: int = REFINE_ITERATIONS) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
@@ -213,6 +226,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         v = np.array([-u[1], u[0]])
         c = np.array([cx, cy])
         pts, side_l = [], []
+        init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
         for k, (n, half, tang, half_t, m, nom_half) in enumerate(
                 ((u, length / 2, v, width / 2, 6, nominal[0] / 2), (v, width / 2, u, length / 2, 12, nominal[1] / 2))):
             a = np.linspace(-0.75, 0.75, m) * half_t
@@ -225,6 +239,9 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                             s, t_m)
             ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
             oka, okb = _strong(sa), _strong(sb)
+            if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
+                ma, mb = float(np.median(ea[oka])), float(np.median(eb[okb]))
+                init[k] = (ma - mb) / 2, (ma + mb) / 2
             pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
             side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
         P, side = np.concatenate(pts), np.array(side_l)
@@ -247,7 +264,9 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             J[:, 2] = np.einsum("ij,ij->i", d, dn)
             return r, J
 
-        fit = _gauss_newton(rj, np.array([cx, cy, yaw, length / 2, width / 2]))
+        c0 = c + init[0][0] * u + init[1][0] * v
+        x0 = np.array([c0[0], c0[1], yaw, length / 2 + init[0][1], width / 2 + init[1][1]])
+        fit = _gauss_newton(rj, x0, groups=side)
         if fit is None:
             return None
         x, rms = fit
@@ -317,7 +336,7 @@ def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
-               nominal_d: float, iterations: int = 2) -> Refined | None:
+               nominal_d: float, iterations: int = REFINE_ITERATIONS) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
@@ -343,7 +362,8 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         lo_n, hi_n = (_rod_silhouette_offsets(nominal_d / 2 * f, lat_C, Hc - nominal_d / 2 * f) for f in (0.94, 1.06))
         zero = np.zeros(m)
         e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win,
-                                               (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now)
+                                               (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now,
+                                               size_bias=0.15)
         ok = _strong(st_hi) & _strong(st_lo)
         if ok.sum() < 4:
             return None
