@@ -215,7 +215,10 @@ def detection_footprint(det, cfg) -> Footprint:
     return Footprint(det.label, x, y, float(det.yaw_rad), float(length), float(width), "rect", float(det.confidence))
 
 
-def score_scenes(cfg, scenes, detect) -> dict:
+AP_MIN_SCORE = 0.05  # the learned detector runs this low for the AP curves and Table 1
+
+
+def score_scenes(cfg, scenes, detect, pose_min_score: float = 0.0) -> dict:
     """`scenes`: iterable of (image, [truth Footprint]); `detect(image)` -> detections (objects with
     label, position_m, yaw_rad, width_m, height_m, confidence). The metrics report
     (`agent.vision.metrics.Evaluation`) with the time `detect` took per image."""
@@ -226,7 +229,10 @@ def score_scenes(cfg, scenes, detect) -> dict:
         dets = list(detect(img))
         times_s.append(time.perf_counter() - t0)
         ev.add(truths, [detection_footprint(d, cfg) for d in dets])
-    out = ev.report()
+    out = ev.report(pose_min_score)
+    order = [o.name for o in cfg.objects]  # the config's class order, then any other label seen
+    out["classes"] = dict(sorted(out["classes"].items(),
+                                 key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
     if times_s:
         ms = np.array(times_s) * 1e3
         out["detect_ms"] = {"p50": percentile(ms, 50), "p99": percentile(ms, 99)}
@@ -294,15 +300,20 @@ def evaluate_learned(cfg, *, synthetic: int | None = None, seed: int = 1, datase
                      detect=None) -> dict:
     """`pickcell eval --mode workspace` for `[detector] kind = "learned"`: footprint AP, Table 1,
     pose errors and counts (`agent.vision.metrics`)."""
-    detect = detect or _pipeline_detect(cfg)
+    cell_score = cfg.detector.min_score
+    ap_score = min(cell_score, AP_MIN_SCORE)
+    if detect is None:  # the APs need the low-score detections too: the detector runs at ap_score
+        low = cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"min_score": ap_score})})
+        low._source_path = cfg._source_path  # model paths resolve against the config's file
+        detect = _pipeline_detect(low)
     if synthetic is not None:
-        res = score_scenes(cfg, family_scenes(cfg, synthetic, seed), detect)
+        res = score_scenes(cfg, family_scenes(cfg, synthetic, seed), detect, cell_score)
         source = f"synthetic N={synthetic} seed={seed} (bin scene family)"
     else:
-        res = score_scenes(cfg, dataset_scenes(cfg, dataset), detect)
+        res = score_scenes(cfg, dataset_scenes(cfg, dataset), detect, cell_score)
         source = str(dataset)
     return {"mode": "workspace", "detector": "learned", "model": cfg.detector.model, "source": source,
-            "min_score": cfg.detector.min_score, **res,
+            "min_score": cell_score, "ap_min_score": ap_score, **res,
             "seed001": {"table1_ap": dict(zip((f"{t:.1f}" for t in SCORE_THRESHOLDS), SEED_TABLE1, strict=True)),
                         "position_err_m": dict(zip(("mean", "max"), SEED_POSE["position_err_m"], strict=True)),
                         "orientation_err_rad": dict(zip(("mean", "max"), SEED_POSE["orientation_err_rad"],
@@ -314,11 +325,12 @@ def _f(v, fmt: str = "{:.3f}") -> str:
 
 
 def format_learned(res: dict) -> str:
-    lines = [f"pickcell eval: {res['source']}, mode workspace, learned detector {res['model']} "
-             f"(min_score {res['min_score']})",
-             f"  objects {res['objects']} in {res['images']} scenes, detections {res['detections']}: "
+    lines = [f"pickcell eval: {res['source']}, mode workspace, learned detector {res['model']}",
+             f"  objects {res['objects']} in {res['images']} scenes; at the cell's min_score {res['min_score']}: "
              f"found {res['found']}, missed {res['missed']}, false {res['false']} "
-             f"(duplicates {res['duplicates']}), class confusions {res['confused']}"]
+             f"(duplicates {res['duplicates']}), class confusions {res['confused']}",
+             f"  (the APs over the {res['detections']} detections scoring >= {res.get('ap_min_score', 0.0)}; "
+             f"counts and pose errors at the cell's min_score)"]
     for t_label, row in sorted(res["confusion"].items()):
         lines.append("    confused: " + ", ".join(f"{t_label} seen as {d}: {n}" for d, n in sorted(row.items())))
     lines.append("  AP, rotated IoU of the footprints (DOTA, all-point)   @0.5    @0.75   @0.5:0.95   VOC07 11-pt @0.5")

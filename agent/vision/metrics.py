@@ -30,6 +30,9 @@ Pose errors over the true positives at IoU ≥ 0.5 (the AP@0.5 matching): positi
 Euclidean distance of the centres; orientation error asin(|sin(θ̂ − θ)|) (seed 001 eq. 10) for
 rectangles only (rods and bars; a circle has no yaw); mean and max.
 
+`report(pose_min_score)`: the pose errors and the counts below over the detections scoring at
+least that (what a cell acts on); the APs always over every detection given.
+
 Counts, class-agnostic, at IoU ≥ 0.5 (each image greedily, detections in descending score, each
 to the unmatched truth it overlaps most): a detection on a part of its own class is found; on a
 part of another class, a class confusion (`confusion[truth][detected]`); on no part (or only on
@@ -283,10 +286,10 @@ class Evaluation:
         return {"ap": average_precision(r, p), "voc11": voc11_average_precision(r, p),
                 "precision": float(p[-1]), "recall": float(r[-1])}
 
-    def pose_errors(self) -> dict[str, object]:
+    def pose_errors(self, min_score: float = 0.0) -> dict[str, object]:
         pos, ori = [], []
         for label in self.labels():
-            for k, i, j in self._class_tp(label, POSE_IOU)[2]:
+            for k, i, j in self._class_tp(label, POSE_IOU, min_score)[2]:
                 d, t = self.images[k].dets[i], self.images[k].truths[j]
                 pos.append(math.hypot(d.x_m - t.x_m, d.y_m - t.y_m))
                 if t.shape == "rect":
@@ -297,11 +300,12 @@ class Evaluation:
 
         return {"position_err_m": stats(pos), "orientation_err_rad": stats(ori)}
 
-    def counts(self, thr: float = POSE_IOU) -> dict[str, object]:
+    def counts(self, thr: float = POSE_IOU, min_score: float = 0.0) -> dict[str, object]:
         found = missed = false = duplicates = confused = 0
         confusion: dict[str, dict[str, int]] = {}
         for img in self.images:
-            order = sorted(range(len(img.dets)), key=lambda i: -img.dets[i].score)
+            order = sorted((i for i in range(len(img.dets)) if img.dets[i].score >= min_score),
+                           key=lambda i: -img.dets[i].score)
             taken: set[int] = set()
             for i in order:
                 cand = [(img.iou[i, j], j) for j in range(len(img.truths)) if j not in taken and img.iou[i, j] >= thr]
@@ -326,7 +330,9 @@ class Evaluation:
 
     # -- the report
 
-    def report(self) -> dict[str, object]:
+    def report(self, pose_min_score: float = 0.0) -> dict[str, object]:
+        """Everything above; the pose errors and the counts over the detections scoring at least
+        `pose_min_score` (the score a cell acts on), the APs over all of them."""
         labels = self.labels()
         classes: dict[str, dict[str, object]] = {}
         for label in labels:
@@ -368,6 +374,6 @@ class Evaluation:
             "mean": {"ap50": mean("ap50"), "ap75": mean("ap75"), "ap50_95": mean("ap50_95"),
                      "voc11_ap50": mean("voc11_ap50")},
             "score_table": table,
-            **self.pose_errors(),
-            **self.counts(),
+            **self.pose_errors(pose_min_score),
+            **self.counts(min_score=pose_min_score),
         }

@@ -87,3 +87,20 @@ def test_bad_requests_are_one_line_errors(tmp_path):
     (tmp_path / "bad" / "truth.csv").write_text("image,class,ws_x_m\nscene_0000.png,bar,0.1\n")
     with pytest.raises(PickcellError, match="truth.csv:2: bad row"):
         list(dataset_scenes(load_config(BIN), tmp_path / "bad"))
+
+
+@pytest.mark.skipif(not (REPO / "models" / "bin-detector.onnx").is_file(), reason="models/bin-detector.onnx not built")
+def test_eval_cli_on_the_shipped_model():
+    import json
+    import subprocess
+
+    from tests.conftest import pickcell_cmd
+
+    r = subprocess.run([*pickcell_cmd(), "eval", "--mode", "workspace", "--config", str(BIN), "--synthetic", "1",
+                        "--seed", "424242", "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["images"] == 1 and res["objects"] >= 1
+    present = list(res["classes"])
+    assert present == [c for c in ("marker", "bar", "puck") if c in present]  # the config's order
+    assert len(res["score_table"]) == 9 and res["seed001"]["table1_ap"]["0.5"] == 0.54

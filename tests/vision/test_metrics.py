@@ -178,3 +178,13 @@ def test_empty_evaluation():
     rep = Evaluation().report()
     assert rep["images"] == 0 and rep["mean"]["ap50"] is None
     assert rep["position_err_m"]["mean"] is None
+
+
+def test_pose_errors_and_counts_at_the_cells_min_score():
+    ev = Evaluation()
+    ev.add([rect(0.1, 0.1), rect(0.3, 0.1)], [rect(0.1 + 0.002, 0.1, score=0.9), rect(0.3, 0.1, score=0.2)])
+    everything, cell = ev.report(), ev.report(pose_min_score=0.5)
+    assert everything["classes"]["bar"]["ap50"] == cell["classes"]["bar"]["ap50"] == pytest.approx(1.0)
+    assert everything["position_err_m"]["n"] == 2 and everything["found"] == 2
+    assert cell["position_err_m"]["n"] == 1 and cell["position_err_m"]["mean"] == pytest.approx(0.002)
+    assert (cell["found"], cell["missed"]) == (1, 1)
