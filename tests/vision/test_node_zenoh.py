@@ -99,7 +99,9 @@ def test_vision_agent_publishes_and_answers_latest(router_endpoint, sessions, tm
             return replies if replies and any(d.settled for d in replies[0].detections) else None
 
         replies = wait_for(settled_reply, 30, interval_s=0.1, what="a settled `latest` reply")
-        assert len(replies) == 1 and replies[0].cell_id == CELL and replies[0].seq <= max(f.seq for f in got)
+        assert len(replies) == 1 and replies[0].cell_id == CELL
+        # the reply is a published frame: the subscription gets it too (the two paths race)
+        wait_for(lambda: max(f.seq for f in got) >= replies[0].seq, 10, what="the replied frame on the subscription")
         assert alive_tokens(query_bus, alive_key.rsplit("/", 1)[0] + "/*") == [alive_key]
         wait_for(lambda: previews, 10, what="a JPEG preview")
         assert previews[0][:2] == b"\xff\xd8"  # JPEG SOI
