@@ -432,15 +432,16 @@ app.add_typer(train_app, name="train")
 def train_detector(
     out: Annotated[Path, typer.Option("--out", "-o", help="The ONNX file to write (the model card goes beside it).")],
     config: ConfigOpt = None,
-    images: Annotated[int, typer.Option(help="Rendered training scenes.")] = 1600,
-    epochs: Annotated[int, typer.Option(help="Passes over them.")] = 24,
+    images: Annotated[int, typer.Option(help="Rendered training scenes.")] = 1200,
+    epochs: Annotated[int, typer.Option(help="Passes over them.")] = 12,
     seed: Annotated[int, typer.Option(help="Seed of the scenes, the augmentation and the weights.")] = 0,
     eval_images: Annotated[int, typer.Option("--eval-images", help="Held-out scenes for the model card.")] = 60,
+    cache: Annotated[Path | None, typer.Option(help="Keep the rendered scenes here; a later run reads them back.")] = None,
 ) -> None:
     """Render scenes, train the rotated-box detector, export ONNX, evaluate held out, write the model card."""
     from agent.vision.train_cmd import run_train_detector
 
-    run_train_detector(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images)
+    run_train_detector(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images, cache=cache)
 
 
 def main() -> None:

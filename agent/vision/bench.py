@@ -114,6 +114,11 @@ def run_bench_vision(frames: int = 300, config: Path | None = None, files: int =
     from agent.vision.pipeline import Pipeline
     from schemas.config import load_config, parse_config
 
+    if config is not None and load_config(config).detector.kind == "learned":
+        from agent.vision.learned.bench import bench_learned
+
+        bench_learned(load_config(config), frames)  # the learned pipeline, then the HSV figures on their scenes
+        config = None
     tmp = Path(tempfile.mkdtemp(prefix="pickcell-bench-"))
     default_threads = cv2.getNumThreads()
     try:

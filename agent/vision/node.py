@@ -368,8 +368,11 @@ def run_vision(config_path: Path | None, *, source: str | None, connect: list[st
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
 
+    from agent.vision.pipeline import Pipeline
+
+    pipeline = Pipeline(cfg)  # a bad detector model is an error now, before the bus and the first frame
     with open_bus(cfg.zenoh, connect=connect, tls_dir=tls_dir, identity=identity) as bus:
-        agent = VisionAgent(cfg, lambda: open_source(spec, cfg), bus, preview_dir=preview_dir)
+        agent = VisionAgent(cfg, lambda: open_source(spec, cfg), bus, pipeline=pipeline, preview_dir=preview_dir)
         failure: list[BaseException] = []
 
         def target() -> None:

@@ -52,8 +52,8 @@ def _footprints(dets, truths):
     return t, d
 
 
-def run_train_detector(config: Path | None, out: Path, images: int = 1600, epochs: int = 24, seed: int = 0,
-                       eval_images: int = 60, workers: int = 2, threads: int = 2) -> dict:
+def run_train_detector(config: Path | None, out: Path, images: int = 1200, epochs: int = 12, seed: int = 0,
+                       eval_images: int = 60, workers: int = 2, threads: int = 2, cache: Path | None = None) -> dict:
     try:
         import torch
     except ImportError:
@@ -84,7 +84,8 @@ def run_train_detector(config: Path | None, out: Path, images: int = 1600, epoch
 
     bar = ProgressBar(images, "rendering")
     t0 = time.monotonic()
-    samples = render_dataset(cfg, grid, [base + i for i in range(images)], workers=workers, progress=bar.update)
+    samples = render_dataset(cfg, grid, [base + i for i in range(images)], workers=workers, progress=bar.update,
+                             cache_dir=cache)
     bar.close()
     t_render = time.monotonic() - t0
     n_parts = sum(len(b) for _, b in samples)
@@ -124,7 +125,7 @@ def run_train_detector(config: Path | None, out: Path, images: int = 1600, epoch
         "command": f"pickcell train detector --config {config} --out {out} --images {images} --epochs {epochs} --seed {seed}",
         "classes": classes, "grid": {"m_per_px": grid.m_per_px, "width_px": grid.width_px, "height_px": grid.height_px,
                                      "x0_m": grid.x0_m, "y1_m": grid.y1_m},
-        "images": images, "parts": n_parts, "epochs": epochs, "seed": seed, "eval_images": eval_images,
+        "images": images, "parts": n_parts, "cached": cache is not None, "epochs": epochs, "seed": seed, "eval_images": eval_images,
         "parameters": params, "macs": macs, "flops": 2 * macs, "file_bytes": out.stat().st_size,
         "seconds": {"render": t_render, "train": res.seconds, "eval": t_eval, "total": wall},
         "losses": res.losses, "machine": {"cpu": _cpu_name(), "cpus": os.cpu_count(), "torch_threads": threads,

@@ -15,6 +15,7 @@ import math
 import multiprocessing as mp
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -72,23 +73,67 @@ def _work(args):
     return make_sample(cfg, grid, seed)
 
 
+def cache_key(cfg: CellConfig, grid: RectifiedGrid) -> str:
+    """What a rendered sample depends on: the renderer's inputs from the config, the grid, this format."""
+    import hashlib
+
+    parts = [cfg.camera.model_dump_json(), cfg.workspace.model_dump_json() if cfg.workspace else "",
+             *[o.model_dump_json() for o in cfg.objects], repr(grid), "sample-1"]
+    return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def _save(path: Path, sample: tuple[np.ndarray, list[PixelBox]]) -> None:
+    img, boxes = sample
+    arr = np.array([[b.class_index, b.col, b.row, b.length_px, b.width_px, b.yaw_rad,
+                     ["rod", "box", "cylinder"].index(b.shape)] for b in boxes], np.float64).reshape(-1, 7)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, image=img, boxes=arr)
+    tmp.replace(path)
+
+
+def _load(path: Path) -> tuple[np.ndarray, list[PixelBox]]:
+    with np.load(path) as z:
+        img, arr = z["image"], z["boxes"]
+    return img, [PixelBox(int(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]),
+                          ("rod", "box", "cylinder")[int(r[6])]) for r in arr]
+
+
 def render_dataset(cfg: CellConfig, grid: RectifiedGrid, seeds: list[int], workers: int = 2,
-                   progress: Callable[[int], None] | None = None) -> list[tuple[np.ndarray, list[PixelBox]]]:
-    """`make_sample` for every seed, in `workers` processes (order kept)."""
-    out = []
-    if workers <= 1:
+                   progress: Callable[[int], None] | None = None, cache_dir: Path | None = None
+                   ) -> list[tuple[np.ndarray, list[PixelBox]]]:
+    """`make_sample` for every seed, in `workers` processes (order kept). With `cache_dir`, each
+    sample is kept there (under a key of what it depends on) and read back by a later run."""
+    out: dict[int, tuple[np.ndarray, list[PixelBox]]] = {}
+    folder = None
+    if cache_dir is not None:
+        folder = Path(cache_dir) / cache_key(cfg, grid)
+        folder.mkdir(parents=True, exist_ok=True)
         for s in seeds:
-            out.append(make_sample(cfg, grid, s))
-            if progress:
-                progress(1)
-        return out
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers) as pool:
-        for r in pool.imap(_work, [(cfg, grid, s) for s in seeds], chunksize=4):
-            out.append(r)
-            if progress:
-                progress(1)
-    return out
+            p = folder / f"{s}.npz"
+            if p.is_file():
+                try:
+                    out[s] = _load(p)
+                except (OSError, ValueError, KeyError):
+                    continue
+                if progress:
+                    progress(1)
+    todo = [s for s in seeds if s not in out]
+
+    def keep(s: int, r) -> None:
+        out[s] = r
+        if folder is not None:
+            _save(folder / f"{s}.npz", r)
+        if progress:
+            progress(1)
+
+    if workers <= 1 or len(todo) <= 1:
+        for s in todo:
+            keep(s, make_sample(cfg, grid, s))
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for s, r in zip(todo, pool.imap(_work, [(cfg, grid, s) for s in todo], chunksize=4), strict=True):
+                keep(s, r)
+    return [out[s] for s in seeds]
 
 
 # ----------------------------------------------------------------------------- augmentation

@@ -89,6 +89,10 @@ class LearnedDetector:
         out = self.model.infer(rect)
         boxes = nms(decode(out, self.grid, self.model.stride, len(self.specs), det.min_score), det.nms_iou)
         self.last_boxes = boxes
+        return self.refine_boxes(image_bgr, T_camera_workspace, boxes)
+
+    def refine_boxes(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, boxes: list[Box]
+                     ) -> list[LearnedMeasurement]:
         sp = EdgeSampler(image_bgr, T_camera_workspace, self.K, self.dist)
         found = []
         for b in boxes:

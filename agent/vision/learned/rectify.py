@@ -23,6 +23,7 @@ from schemas.config import CellConfig
 MARGIN_M = 0.024
 ALIGN_PX = 16
 OVERSAMPLE = 2  # the map is sampled this much finer, then area-averaged (no aliasing)
+REUSE_PX = 0.05  # the network's input (2 mm/px) does not change visibly below this
 
 
 @dataclass(frozen=True)
@@ -87,12 +88,22 @@ class Rectifier:
         self.grid = grid
         self.K = cfg.camera.camera_matrix()
         self.dist = cfg.camera.dist_coeffs()
-        self._key: bytes | None = None
+        self._key: np.ndarray | None = None
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
 
+    def _probe(self, T_camera_workspace: np.ndarray) -> np.ndarray:
+        """Where the grid's corners and centre fall in the image under this pose (px)."""
+        g = self.grid
+        x, y = g.to_workspace(np.array([0.0, g.width_px - 1, g.width_px - 1, 0.0, g.width_px / 2]),
+                              np.array([0.0, 0.0, g.height_px - 1, g.height_px - 1, g.height_px / 2]))
+        return project_workspace(np.column_stack([x, y, np.zeros(5)]), np.asarray(T_camera_workspace, float),
+                                 self.K, self.dist)
+
     def maps(self, T_camera_workspace: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = np.asarray(T_camera_workspace, np.float64).tobytes()
-        if key != self._key:
+        """The remap tables; reused while the pose moves the grid by less than `REUSE_PX` in the
+        image (a fixed camera's pose from the markers jitters by a few hundredths of a pixel)."""
+        probe = self._probe(T_camera_workspace)
+        if self._key is None or np.abs(probe - self._key).max() > REUSE_PX:
             g, s = self.grid, OVERSAMPLE
             cols = (np.arange(g.width_px * s) + 0.5) / s - 0.5
             rows = (np.arange(g.height_px * s) + 0.5) / s - 0.5
@@ -101,7 +112,7 @@ class Rectifier:
             pts = np.stack([xx, yy, np.zeros_like(xx)], axis=-1)
             uv = project_workspace(pts, np.asarray(T_camera_workspace, float), self.K, self.dist)
             m1, m2 = cv2.convertMaps(uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32), cv2.CV_16SC2)
-            self._maps, self._key = (m1, m2), key
+            self._maps, self._key = (m1, m2), probe
         return self._maps  # type: ignore[return-value]
 
     def rectify(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ from schemas.config import ObjectSpec
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
 END_WIN_M = 0.008  # a rod's ends: the network's length is the least certain
-REFINE_ITERATIONS = int(__import__("os").environ.get("PICKCELL_REFINE_IT", "2"))
+ITERATIONS = {"box": 1, "cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
 
 @dataclass(frozen=True)
@@ -91,29 +91,6 @@ def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.where((f >= 0) & (f <= len(s) - 1), v, 0.0)
 
 
-def _pick(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray | float, prior_weight: float = 0.1
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Per line, the top-edge position e (from the candidates `e`) that best explains the evidence:
-    G(e) plus G(e + δ) where δ > 0 (a visible wall's bottom edge), with a mild pull towards e = 0.
-    Returns (e_best (n_lines,), strength (n_lines,)). Sub-sample by a parabola through the best."""
-    n = g.shape[0]
-    delta = np.broadcast_to(np.asarray(delta, float), (n,))
-    ee = np.broadcast_to(e[None, :], (n, len(e)))
-    score = _interp_rows(g, s, ee)
-    wall = delta > DS_M
-    if np.any(wall):
-        score[wall] += _interp_rows(g[wall], s, ee[wall] + delta[wall, None])
-    top = score.max(axis=1)
-    score = score - prior_weight * top[:, None] * np.abs(e)[None, :] / max(float(np.abs(e).max()), 1e-9)
-    k = np.argmax(score, axis=1)
-    kk = np.clip(k, 1, len(e) - 2)
-    rows = np.arange(n)
-    a, b, c = score[rows, kk - 1], score[rows, kk], score[rows, kk + 1]
-    den = a - 2 * b + c
-    off = np.where((k == kk) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
-    return e[k] + np.clip(off, -1, 1) * (e[1] - e[0]), top
-
-
 def _scores(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """Per line, the evidence for the top edge at each offset of `e`: G(e), plus G(e + δ) where a
     wall shows (δ > 0): (n_lines, len(e))."""
@@ -149,6 +126,10 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     e = np.arange(-R, R + 1) * de
     Sa = _scores(ga, s, e, delta_a)
     Sb = _scores(gb, s, e, delta_b)
+    # a neighbour's stronger edge must not drag a pair off its part: cap each side's evidence at
+    # its typical strength over the lines
+    Sa = np.minimum(Sa, 1.2 * float(np.median(Sa.max(axis=1))))
+    Sb = np.minimum(Sb, 1.2 * float(np.median(Sb.max(axis=1))))
     km = np.arange(-M, M + 1)
     kh = np.arange(H0, H1 + 1)
     ia = R + km[None, :] + kh[:, None]
@@ -217,7 +198,7 @@ def _strong(strength: np.ndarray) -> np.ndarray:
 
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               nominal: tuple[float, float], iterations: int = REFINE_ITERATIONS) -> Refined | None:
+               nominal: tuple[float, float], iterations: int = ITERATIONS["box"]) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
@@ -281,8 +262,8 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
 # ----------------------------------------------------------------------------- puck
 
 
-def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, iterations: int = 2,
-                n_angles: int = 40) -> Refined | None:
+def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, nominal_r: float,
+                iterations: int = ITERATIONS["cylinder"], n_angles: int = 40) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     phi = np.arange(n_angles) * (2 * math.pi / n_angles)
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
@@ -298,8 +279,11 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
         disc = nd * nd - D @ D + rb * rb
         delta = np.maximum(np.where(disc > 0, nd + np.sqrt(np.maximum(disc, 0.0)) - radius, 0.0), 0.0)
         s = np.arange(-win - 0.001, win + float(delta.max()) + 0.001 + DS_M / 2, DS_M)
-        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
-        best, strength = _pick(sp.gradient(edge, nrm, s, t_m), s, e, delta)
+        g = sp.gradient(edge, nrm, s, t_m)
+        half = n_angles // 2  # angle j and j + half are opposite: a pair
+        ea, eb, sa, sb = _pick_pairs(g[:half], g[half:], s, delta[:half], delta[half:], win,
+                                     nominal_r * 0.94 - radius, nominal_r * 1.06 - radius)
+        best, strength = np.concatenate([ea, eb]), np.concatenate([sa, sb])
         ok = _strong(strength)
         P = (edge + best[:, None] * nrm)[ok]
         if len(P) < 12:
@@ -335,14 +319,31 @@ def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]
     return (-a * r * r - q) / A, (-a * r * r + q) / A
 
 
+def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least-median-of-squares start for a robust line fit y = p0 + p1·x: the line through two
+    points with the smallest median residual; weights 1 for points near it, else 0."""
+    n = len(x)
+    i, j = np.triu_indices(n, 1)
+    dx = x[j] - x[i]
+    ok = np.abs(dx) > 1e-9
+    i, j, dx = i[ok], j[ok], dx[ok]
+    if len(i) == 0:
+        return np.ones(n)
+    p1 = (y[j] - y[i]) / dx
+    p0 = y[i] - p1 * x[i]
+    res = np.abs(y[None, :] - (p0[:, None] + p1[:, None] * x[None, :]))
+    med = np.median(res, axis=1)
+    k = int(np.argmin(med))
+    return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
+
+
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
-               nominal_d: float, iterations: int = REFINE_ITERATIONS) -> Refined | None:
+               nominal_d: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
         win = WIN_M[min(it, len(WIN_M) - 1)]
         s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
-        e = np.arange(-win, win + DS_M / 2, DS_M / 2)
         end_win = END_WIN_M if it == 0 else WIN_M[-1]
         r = diameter / 2
         u = np.array([math.cos(yaw), math.sin(yaw)])
@@ -373,7 +374,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         wid = hi - lo
         # axis line: lateral = p0 + slope·a (robust), diameter from the silhouettes' separation
         A = np.column_stack([np.ones(ok.sum()), a[ok]])
-        wts = np.ones(ok.sum())
+        wts = _lmeds_line_weights(a[ok], mid)
         for _it in range(4):
             coef = np.linalg.lstsq(A * wts[:, None], mid * wts, rcond=None)[0]
             wts = _robust(mid - A @ coef)
@@ -449,7 +450,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
     if shape == "rod":
         out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m)
     elif shape == "cylinder":
-        out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m)
+        out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
         nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
         out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)

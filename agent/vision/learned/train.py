@@ -22,7 +22,6 @@ from agent.vision.learned.rectify import RectifiedGrid
 from agent.vision.learned.runner import MODEL_FORMAT
 
 
-
 def focal_loss(logits: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = gt.eq(1).float()

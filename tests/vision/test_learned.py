@@ -1,0 +1,239 @@
+"""The learned detector: decoding and rotated NMS (pure), targets -> decode round trip, the edge
+refinement on rendered scenes (true boxes made coarse, as the network gives them), the model's
+checks at start, a frame without markers, and the shipped model through the pipeline."""
+
+from __future__ import annotations
+
+import logging
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.vision.learned.data import PixelBox, targets
+from agent.vision.learned.decode import HEAD_CHANNELS, Box, decode, nms, rotated_iou
+from agent.vision.learned.rectify import RectifiedGrid
+from schemas.config import load_config
+from schemas.errors import ConfigError
+from tests.conftest import REPO, pickcell_cmd
+
+BIN_CONFIG = REPO / "config" / "bin.example.toml"
+MODEL = REPO / "models" / "bin-detector.onnx"
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(BIN_CONFIG)
+
+
+# ----------------------------------------------------------------------------- pure
+
+
+def test_rotated_iou_of_known_overlaps():
+    a = Box(0, 0.9, 0.1, 0.1, 0.06, 0.02, 0.0)
+    assert rotated_iou(a, a) == pytest.approx(1.0, abs=1e-6)
+    half = Box(0, 0.9, 0.13, 0.1, 0.06, 0.02, 0.0)  # shifted by half its length: 1/3 IoU
+    assert rotated_iou(a, half) == pytest.approx(1 / 3, abs=1e-3)
+    cross = Box(0, 0.9, 0.1, 0.1, 0.06, 0.02, math.pi / 2)  # a 20 x 20 mm square in common
+    assert rotated_iou(a, cross) == pytest.approx(400 / (2 * 1200 - 400), abs=1e-3)
+    far = Box(0, 0.9, 0.3, 0.1, 0.06, 0.02, 0.0)
+    assert rotated_iou(a, far) == 0.0
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes_and_touching_neighbours():
+    best = Box(1, 0.9, 0.1, 0.1, 0.06, 0.02, 0.0)
+    dup = Box(1, 0.6, 0.101, 0.1, 0.061, 0.02, 0.02)
+    other_class_dup = Box(2, 0.5, 0.1, 0.1, 0.04, 0.04, 0.0)
+    touching = Box(1, 0.7, 0.1, 0.12, 0.06, 0.02, 0.0)  # side by side, gap 0
+    kept = nms([dup, touching, other_class_dup, best], 0.3)
+    assert kept == [best, touching]
+
+
+def test_targets_decode_round_trip(cfg):
+    """A network that outputs exactly its training targets decodes to the boxes it was trained on."""
+    grid = RectifiedGrid.for_config(cfg, 0.002)
+    stride = 4
+    oh, ow = grid.height_px // stride, grid.width_px // stride
+    boxes = [PixelBox(0, 60.3, 50.7, 62.0, 8.5, 0.7, "rod"), PixelBox(1, 150.2, 120.9, 30.0, 10.0, -1.2, "box"),
+             PixelBox(2, 100.0, 140.0, 20.0, 20.0, 0.0, "cylinder"), PixelBox(1, 160.4, 60.1, 30.0, 10.0, 1.5, "box")]
+    heat, reg, _ = targets(boxes, 3, oh, ow, stride)
+    out = np.concatenate([heat, reg])[None]
+    assert out.shape == (1, 3 + HEAD_CHANNELS, oh, ow)
+    found = nms(decode(out, grid, stride, 3, 0.5), 0.3)
+    assert len(found) == len(boxes)
+    for b in boxes:
+        x, y = grid.to_workspace(b.col, b.row)
+        d = min(found, key=lambda f: math.hypot(f.x_m - x, f.y_m - y))
+        assert d.class_index == b.class_index
+        assert math.hypot(d.x_m - x, d.y_m - y) < 1e-6
+        assert d.length_m == pytest.approx(b.length_px * grid.m_per_px, rel=1e-4)
+        assert d.width_m == pytest.approx(b.width_px * grid.m_per_px, rel=1e-4)
+        if b.shape != "cylinder":
+            assert abs(math.sin(d.yaw_rad - b.yaw_rad)) < 1e-4
+
+
+def test_grid_pixel_workspace_round_trip(cfg):
+    grid = RectifiedGrid.for_config(cfg, 0.002)
+    assert grid.width_px % 16 == 0 and grid.height_px % 16 == 0
+    x, y = grid.to_workspace(np.array([0.0, 10.5]), np.array([0.0, 20.25]))
+    c, r = grid.to_pixel(x, y)
+    assert np.allclose(c, [0.0, 10.5]) and np.allclose(r, [0.0, 20.25])
+    assert y[1] < y[0]  # rows run towards -y: the table seen from above
+
+
+# ----------------------------------------------------------------------------- refinement
+
+
+def test_refinement_measures_each_class_to_a_fraction_of_a_millimetre(cfg):
+    """Rendered scenes of the family; each part's true box made coarse (±1.5 mm, ±4 % size, ±1°,
+    parallax not removed: as the network sees it) is refined on the image edges."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned.refine import EdgeSampler, refine
+    from agent.vision.workspace import WorkspaceLocator
+
+    loc = WorkspaceLocator(cfg)
+    errs: dict[str, list[float]] = {}
+    yaw_errs = []
+    for i in range(3):
+        rng = np.random.default_rng([4242, i])
+        img, truth = render_random(cfg, rng)
+        pose = loc.locate(img)
+        assert pose is not None
+        sp = EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+        C = sp.C
+        for o in truth.objects:
+            h = o.position_table_m[2] / 2 if o.shape == "rod" else o.position_table_m[2]
+            k = C[2] / (C[2] - h)
+            x, y = o.position_table_m[:2]
+            coarse = Box(0, 0.9, C[0] + (x - C[0]) * k + rng.normal(0, 0.0015), C[1] + (y - C[1]) * k + rng.normal(0, 0.0015),
+                         o.length_m * k * rng.uniform(0.96, 1.04), o.width_m * k * rng.uniform(0.96, 1.04),
+                         o.yaw_table_rad + rng.normal(0, 0.017))
+            r = refine(sp, coarse, cfg.object(o.label))
+            assert r.refined
+            errs.setdefault(o.label, []).append(math.hypot(r.x_m - x, r.y_m - y))
+            if o.shape != "cylinder":
+                yaw_errs.append(math.asin(min(1.0, abs(math.sin(r.yaw_rad - o.yaw_table_rad)))))
+    assert set(errs) == {"marker", "bar", "puck"}
+    all_errs = [e for v in errs.values() for e in v]
+    assert np.mean(all_errs) < 0.0005 and np.max(all_errs) < 0.0015, errs
+    assert np.max(yaw_errs) < math.radians(1.0)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _with_model(tmp_path: Path, model: Path, objects: str | None = None) -> Path:
+    text = BIN_CONFIG.read_text().replace('model = "../models/bin-detector.onnx"', f'model = "{model}"')
+    if objects is not None:
+        text = text.replace('name = "puck"', f'name = "{objects}"')
+    p = tmp_path / "cell.toml"
+    p.write_text(text)
+    return p
+
+
+def _pipeline_error(path: Path) -> str:
+    from agent.vision.pipeline import Pipeline
+
+    with pytest.raises(ConfigError) as e:
+        Pipeline(load_config(path))
+    return str(e.value)
+
+
+def test_missing_or_corrupt_model_is_an_error_at_start(tmp_path):
+    assert "file not found" in _pipeline_error(_with_model(tmp_path, tmp_path / "nope.onnx"))
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07this is not a protobuf" * 50)
+    assert "not a readable ONNX model" in _pipeline_error(_with_model(tmp_path, bad))
+
+
+def test_relative_model_path_is_relative_to_the_config(tmp_path):
+    (tmp_path / "sub").mkdir()
+    text = BIN_CONFIG.read_text().replace('model = "../models/bin-detector.onnx"', 'model = "sub/m.onnx"')
+    p = tmp_path / "cell.toml"
+    p.write_text(text)
+    assert str(tmp_path / "sub" / "m.onnx") in _pipeline_error(p)
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model (pickcell train detector makes it)")
+def test_class_mismatch_and_wrong_input_size_are_errors_at_start(tmp_path):
+    msg = _pipeline_error(_with_model(tmp_path, MODEL, objects="washer"))
+    assert "classes" in msg and "washer" in msg
+    text = _with_model(tmp_path, MODEL).read_text().replace("x_m = 0.4", "x_m = 0.5")  # a wider workspace
+    p = tmp_path / "wide.toml"
+    p.write_text(text)
+    msg = _pipeline_error(p)
+    assert "takes input" in msg and "retrain" in msg
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model (pickcell train detector makes it)")
+def test_cli_with_a_bad_model_exits_2_with_one_line(tmp_path):
+    import cv2
+
+    img = tmp_path / "x.png"
+    cv2.imwrite(str(img), np.full((720, 1280, 3), 128, np.uint8))
+    cfg = _with_model(tmp_path, MODEL, objects="washer")
+    r = subprocess.run([*pickcell_cmd(), "detect", str(img), "--config", str(cfg), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and "classes" in lines[0] and "Traceback" not in r.stderr
+    assert r.stdout == ""
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model (pickcell train detector makes it)")
+def test_image_without_markers_gives_no_detections_and_a_logged_reason(cfg, caplog):
+    from agent.vision.camera.base import Frame
+    from agent.vision.pipeline import Pipeline
+
+    pipe = Pipeline(cfg)
+    blank = np.full((720, 1280, 3), 90, np.uint8)
+    with caplog.at_level(logging.WARNING):
+        msg = pipe.process(Frame(image_bgr=blank, seq=1, stamp_ns=1, source="test"))
+        msg2 = pipe.process(Frame(image_bgr=blank, seq=2, stamp_ns=2, source="test"))
+    assert msg.detections == () and msg2.detections == ()
+    reasons = [r for r in caplog.records if "markers" in r.getMessage()]
+    assert len(reasons) == 1  # once per change, not once per frame
+
+
+# ----------------------------------------------------------------------------- the shipped model
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model (pickcell train detector makes it)")
+def test_shipped_model_finds_and_measures_every_part(cfg):
+    from agent.vision.camera.base import Frame
+    from agent.vision.camera.scene import render_random
+    from agent.vision.pipeline import Pipeline
+
+    assert MODEL.stat().st_size <= 10 * 1024 * 1024
+    pipe = Pipeline(cfg)
+    n_truth = n_found = 0
+    for i in range(3):
+        img, truth = render_random(cfg, np.random.default_rng([777, i]))
+        pipe.reset()
+        msg = pipe.process(Frame(image_bgr=img, seq=i, stamp_ns=i + 1, source="test"))
+        assert msg.frame_id == "workspace"
+        for o in truth.objects:
+            n_truth += 1
+            near = [d for d in msg.detections if d.label == o.label
+                    and math.hypot(d.position_m[0] - o.position_table_m[0], d.position_m[1] - o.position_table_m[1]) < 0.002]
+            if near:
+                n_found += 1
+                d = near[0]
+                assert d.width_m == pytest.approx(o.length_m, rel=0.06)
+                assert d.height_m == pytest.approx(o.width_m, rel=0.12)
+                assert d.position_m[2] == pytest.approx(o.position_table_m[2], abs=0.002)
+                if o.shape != "cylinder":
+                    assert abs(math.sin(d.yaw_rad - o.yaw_table_rad)) < math.sin(math.radians(1.5))
+        assert len(msg.detections) <= len(truth.objects) + 1
+    assert n_found >= n_truth - 1, (n_found, n_truth)
+
+
+def test_vision_agent_with_a_missing_model_exits_2_before_the_bus(tmp_path):
+    """No router runs here: the model's error comes first, at start, as one line."""
+    cfg = _with_model(tmp_path, tmp_path / "missing.onnx")
+    r = subprocess.run([*pickcell_cmd(), "vision", "--config", str(cfg), "--connect", "tcp/127.0.0.1:9",
+                        "--max-frames", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "file not found" in r.stderr and "Traceback" not in r.stderr
