@@ -3,7 +3,7 @@
 `sample_scene(cfg, rng)` draws one `render.Scene`: the camera pose (0.55–0.85 m from the workspace
 centre along its optical axis, the axis up to 20° from the table normal, any roll, all four markers
 in view), the table's colour and texture, the light (brightness 0.6–1.4, gradient up to 30 %
-across the workspace, directional + ambient, mild specular), the sensor (noise σ 0.5–3 grey
+across the workspace, directional + ambient, mild specular), shadows cast by the parts in most scenes, the sensor (noise σ 0.5–3 grey
 levels, blur σ 0.2–1 px) and 1–8 parts of the configured classes (`[[objects]]`), each within
 ±5 % of its nominal size, of random colour (white, black, grey aluminium, saturated, …; every
 part at least 40 in one BGR channel from the table), at random positions and yaws inside the
@@ -19,13 +19,22 @@ Classes map onto solids through `ObjectSpec.resolved_shape`: "rod" (`width_m` = 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from agent.vision.camera.render import Lighting, Material, Part, RenderTruth, Scene, TableLook, polygons_overlap, render
+from agent.vision.camera.render import (
+    Lighting,
+    Material,
+    Part,
+    RenderTruth,
+    Scene,
+    TableLook,
+    polygons_overlap,
+    render,
+)
 from agent.vision.camera.synthetic import markers_in_view
 from schemas.config import CellConfig, ObjectSpec
 from schemas.errors import CameraError
@@ -52,6 +61,8 @@ class FamilyRanges:
     noise_std: tuple[float, float] = (0.5, 3.0)
     blur_px: tuple[float, float] = (0.2, 1.0)
     texture_amplitude: tuple[float, float] = (0.01, 0.05)
+    shadow_probability: float = 0.7  # scenes whose parts cast shadows (the rest: none, as a simple renderer)
+    shadow: tuple[float, float] = (0.4, 1.0)  # the share of the direct light a shadow blocks
 
 
 FAMILY = FamilyRanges()
@@ -171,7 +182,8 @@ def sample_light(cfg: CellConfig, rng: np.random.Generator, ranges: FamilyRanges
     return Lighting(brightness=float(rng.uniform(*ranges.brightness)), ambient=float(rng.uniform(*ranges.ambient)),
                     direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)),
                     gradient=float(rng.uniform(0.0, ranges.max_gradient)), gradient_dir_rad=gdir,
-                    gradient_centre_xy=((x0 + x1) / 2, (y0 + y1) / 2), gradient_span_m=max(span, 1e-3))
+                    gradient_centre_xy=((x0 + x1) / 2, (y0 + y1) / 2), gradient_span_m=max(span, 1e-3),
+                    shadow=float(rng.uniform(*ranges.shadow)) if rng.uniform() < ranges.shadow_probability else 0.0)
 
 
 # ----------------------------------------------------------------------------- parts
@@ -233,10 +245,11 @@ def _touching(part: Part, other: Part, direction_rad: float) -> Part:
 
 
 def place_parts(cfg: CellConfig, rng: np.random.Generator, parts: Sequence[Part], placed: Sequence[Part] = (),
-                ranges: FamilyRanges = FAMILY, max_tries: int = 300) -> list[Part]:
+                ranges: FamilyRanges = FAMILY, max_tries: int = 300,
+                extra_ok: Callable[[Part, Sequence[Part]], bool] | None = None) -> list[Part]:
     """Give each part of `parts` a random position and yaw among `placed` (those keep theirs):
-    inside the workspace, clear of the markers, some touching a neighbour, none overlapping.
-    Parts that find no room in `max_tries` are left out."""
+    inside the workspace, clear of the markers, some touching a neighbour, none overlapping (and
+    `extra_ok(candidate, placed)` where given). Parts that find no room in `max_tries` are left out."""
     x0, y0, x1, y1 = workspace_rect(cfg)
     out = list(placed)
     for p in parts:
@@ -246,7 +259,7 @@ def place_parts(cfg: CellConfig, rng: np.random.Generator, parts: Sequence[Part]
             if out and rng.uniform() < ranges.touching_probability:
                 other = out[int(rng.integers(len(out)))]
                 cand = _touching(cand, other, float(rng.uniform(-math.pi, math.pi)))
-            if placement_ok(cfg, cand, out, ranges):
+            if placement_ok(cfg, cand, out, ranges) and (extra_ok is None or extra_ok(cand, out)):
                 out.append(cand)
                 break
     return out[len(placed):]
