@@ -248,6 +248,19 @@ def _run_stream(fn, stream: list[np.ndarray]) -> list[float]:
     return out
 
 
+def _run_interleaved(fns, stream: list[np.ndarray]) -> list[list[float]]:
+    """Each frame through every function in turn (the order rotating frame by frame), so that the
+    load of a shared machine falls on all of them alike; the times of each."""
+    out: list[list[float]] = [[] for _ in fns]
+    for k, img in enumerate(stream):
+        for j in range(len(fns)):
+            i = (j + k) % len(fns)
+            t0 = time.perf_counter()
+            fns[i](img)
+            out[i].append(time.perf_counter() - t0)
+    return out
+
+
 def bench_tracking(frames: int = 300) -> None:
     """The tracked HSV pipelines on streams of still scenes (see the module docstring), one thread."""
     import tomllib
@@ -262,7 +275,8 @@ def bench_tracking(frames: int = 300) -> None:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        print(f"tracking (fixed camera), 1 thread, {frames} frames per stream; ratio = ours / seed on the same frames:")
+        print(f"tracking (fixed camera), 1 thread, {frames} frames per stream, each frame through ours and the "
+              "seed's in turn; ratio = ours / seed:")
         print(f"{'case':56s} {'median ms':>10s} {'p99 ms':>8s} {'frames/s':>9s} {'ratio p50/p99':>14s}")
 
         def pipe_fn(pipe: Pipeline):
@@ -298,7 +312,7 @@ def bench_tracking(frames: int = 300) -> None:
                 pipe.reset()
                 pipe.tracker.stats = TrackStats()
                 _run_stream(seed, stream[:20])
-                ours_t, seed_t = _run_stream(pipe_fn(pipe), stream), _run_stream(seed, stream)
+                ours_t, seed_t = _run_interleaved([pipe_fn(pipe), seed], stream)
                 st = pipe.tracker.stats
                 row(f"seed pipeline, {w}x{h}, {label}", seed_t)
                 row(f"pickcell tracked, {w}x{h}, {label}", ours_t, seed_t)
@@ -320,9 +334,7 @@ def bench_tracking(frames: int = 300) -> None:
             _run_stream(pipe_fn(p), stream[:20])
             p.reset()
         tracked.workspace.stats = MarkerStats()
-        seed_t = _run_stream(seed_ws, stream)
-        full_t = _run_stream(pipe_fn(full), stream)
-        tracked_t = _run_stream(pipe_fn(tracked), stream)
+        seed_t, full_t, tracked_t = _run_interleaved([seed_ws, pipe_fn(full), pipe_fn(tracked)], stream)
         row(f"seed pipeline (no markers), {cfg.camera.width}x{cfg.camera.height} workspace scene", seed_t)
         row("pickcell HSV workspace mode, untracked", full_t, seed_t)
         row("pickcell HSV workspace mode, tracked (markers + blobs)", tracked_t, seed_t)
