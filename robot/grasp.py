@@ -108,12 +108,6 @@ def finger_regions(part: PartFootprint, closing_yaw_rad: float, g: GripperConfig
             for sign in (1.0, -1.0)]
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-30), 0.0, 1.0))
-    return float(np.linalg.norm(p - (a + t * ab)))
-
-
 def _axes(poly: np.ndarray) -> list[np.ndarray]:
     out = []
     for i in range(len(poly)):
@@ -139,17 +133,22 @@ def signed_distance_polygons(a: np.ndarray, b: np.ndarray) -> float:
         depth = min(depth, overlap)
     if not separated:
         return -depth
-    best = math.inf
-    for p_set, q_poly in ((a, b), (b, a)):
-        for p in p_set:
-            for i in range(len(q_poly)):
-                best = min(best, _point_segment_distance(p, q_poly[i], q_poly[(i + 1) % len(q_poly)]))
-    return best
+    return min(_points_to_edges(a, b), _points_to_edges(b, a))
+
+
+def _points_to_edges(pts: np.ndarray, poly: np.ndarray) -> float:
+    """The smallest distance from any of `pts` (N, 2) to any edge of `poly` (M, 2), vectorized."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a  # (M, 2)
+    ap = pts[:, None, :] - a[None, :, :]  # (N, M, 2)
+    t = np.clip(np.einsum("nmk,mk->nm", ap, ab) / np.maximum(np.einsum("mk,mk->m", ab, ab), 1e-30), 0.0, 1.0)
+    d = ap - t[:, :, None] * ab[None, :, :]
+    return float(np.sqrt(np.min(np.einsum("nmk,nmk->nm", d, d))))
 
 
 def signed_distance_point_polygon(p: np.ndarray, poly: np.ndarray) -> float:
     """Distance from a point to a convex polygon (either winding); negative inside."""
-    d = min(_point_segment_distance(p, poly[i], poly[(i + 1) % len(poly)]) for i in range(len(poly)))
+    d = _points_to_edges(np.asarray(p, float).reshape(1, 2), poly)
     inside = all(np.dot(p - poly[i], n) <= 0 for i, n in enumerate(_outward_normals(poly)))
     return -d if inside else d
 
@@ -178,8 +177,13 @@ def clearance_m(part: PartFootprint, closing_yaw_rad: float, neighbours: Sequenc
                 g: GripperConfig) -> float:
     """The nearest neighbour's distance outside the finger regions (inf with no neighbour)."""
     regions = finger_regions(part, closing_yaw_rad, g)
+    reach = math.hypot(g.max_opening_m / 2 + g.finger_depth_m, g.finger_width_m / 2)  # regions within this of the centre
     best = math.inf
-    for other in neighbours:
+    for other in sorted(neighbours, key=lambda o: math.hypot(o.x_m - part.x_m, o.y_m - part.y_m)):  # near first
+        # a cheap lower bound first: centre distance less both bounding radii
+        r_other = other.along_m / 2 if other.round else math.hypot(other.along_m, other.across_m) / 2
+        if math.hypot(other.x_m - part.x_m, other.y_m - part.y_m) - reach - r_other >= best:
+            continue
         for r in regions:
             best = min(best, distance_to_region(other, r))
     return best
