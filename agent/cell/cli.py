@@ -437,11 +437,14 @@ def train_detector(
     seed: Annotated[int, typer.Option(help="Seed of the scenes, the augmentation and the weights.")] = 0,
     eval_images: Annotated[int, typer.Option("--eval-images", help="Held-out scenes for the model card.")] = 60,
     cache: Annotated[Path | None, typer.Option(help="Keep the rendered scenes here; a later run reads them back.")] = None,
+    budget_min: Annotated[float | None, typer.Option("--budget-min", help="Stop training after this many minutes "
+                                                     "(the learning rate schedule follows the time).")] = None,
 ) -> None:
     """Render scenes, train the rotated-box detector, export ONNX, evaluate held out, write the model card."""
     from agent.vision.train_cmd import run_train_detector
 
-    run_train_detector(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images, cache=cache)
+    run_train_detector(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images, cache=cache,
+                       budget_min=budget_min)
 
 
 def main() -> None:

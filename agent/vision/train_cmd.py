@@ -53,7 +53,8 @@ def _footprints(dets, truths):
 
 
 def run_train_detector(config: Path | None, out: Path, images: int = 1200, epochs: int = 12, seed: int = 0,
-                       eval_images: int = 60, workers: int = 2, threads: int = 2, cache: Path | None = None) -> dict:
+                       eval_images: int = 60, workers: int = 2, threads: int = 2, cache: Path | None = None,
+                       budget_min: float | None = None) -> dict:
     try:
         import torch
     except ImportError:
@@ -90,7 +91,8 @@ def run_train_detector(config: Path | None, out: Path, images: int = 1200, epoch
     t_render = time.monotonic() - t0
     n_parts = sum(len(b) for _, b in samples)
 
-    res = train(samples, len(classes), epochs, seed, progress=lambda label, total: ProgressBar(total, label))
+    res = train(samples, len(classes), epochs, seed, progress=lambda label, total: ProgressBar(total, label),
+                max_seconds=None if budget_min is None else budget_min * 60)
     del samples
     model = res.model
     params = count_parameters(model)
@@ -122,7 +124,10 @@ def run_train_detector(config: Path | None, out: Path, images: int = 1200, epoch
     report = ev.report()
     wall = time.monotonic() - t_all
     card = {
-        "command": f"pickcell train detector --config {config} --out {out} --images {images} --epochs {epochs} --seed {seed}",
+        "command": f"pickcell train detector --config {config} --out {out} --images {images} --epochs {epochs} --seed {seed}"
+                   + (f" --budget-min {budget_min:g}" if budget_min is not None else "")
+                   + (f" --cache {cache}" if cache is not None else ""),
+        "steps": res.steps, "budget_min": budget_min,
         "classes": classes, "grid": {"m_per_px": grid.m_per_px, "width_px": grid.width_px, "height_px": grid.height_px,
                                      "x0_m": grid.x0_m, "y1_m": grid.y1_m},
         "images": images, "parts": n_parts, "cached": cache is not None, "epochs": epochs, "seed": seed, "eval_images": eval_images,
@@ -170,7 +175,9 @@ def write_model_card(path: Path, model_path: Path, c: dict) -> None:
         "- Augmentation: flips, channel permutation, grey, inversion, per-channel gain, gamma, noise.",
         f"- Seed {c['seed']}: training scene i is `default_rng({10_000_000 * (c['seed'] + 1)} + i)`, held-out scene j "
         f"`default_rng({10_000_000 * (c['seed'] + 1) + 5_000_000} + j)`.",
-        f"- {c['epochs']} epochs, batch 16, AdamW, one-cycle learning rate up to 3e-3; loss per epoch: "
+        f"- {c['steps']} steps of batch 16 (at most {c['epochs']} epochs"
+        + (f", within a budget of {c['budget_min']:g} min" if c.get("budget_min") else "")
+        + "), AdamW, one-cycle learning rate up to 3e-3; loss per epoch: "
         + ", ".join(f"{v:.3f}" for v in c["losses"]) + ".",
         "",
         "## Wall time on this machine",

@@ -96,7 +96,9 @@ def test_refinement_measures_each_class_to_a_fraction_of_a_millimetre(cfg):
     loc = WorkspaceLocator(cfg)
     errs: dict[str, list[float]] = {}
     yaw_errs = []
-    for i in range(3):
+    for i in range(12):  # until every class was seen twice
+        if len(errs) == 3 and min(len(v) for v in errs.values()) >= 2:
+            break
         rng = np.random.default_rng([4242, i])
         img, truth = render_random(cfg, rng)
         pose = loc.locate(img)

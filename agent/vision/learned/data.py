@@ -74,11 +74,15 @@ def _work(args):
 
 
 def cache_key(cfg: CellConfig, grid: RectifiedGrid) -> str:
-    """What a rendered sample depends on: the renderer's inputs from the config, the grid, this format."""
+    """What a rendered sample depends on: the renderer's inputs from the config, the renderer's
+    code, the grid, this format."""
     import hashlib
 
+    from agent.vision.camera import render, scene, solids
+
+    code = "".join(Path(m.__file__).read_text(encoding="utf-8") for m in (render, scene, solids))
     parts = [cfg.camera.model_dump_json(), cfg.workspace.model_dump_json() if cfg.workspace else "",
-             *[o.model_dump_json() for o in cfg.objects], repr(grid), "sample-1"]
+             *[o.model_dump_json() for o in cfg.objects], repr(grid), code, "sample-1"]
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 

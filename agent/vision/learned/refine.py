@@ -80,6 +80,17 @@ class EdgeSampler:
         return g
 
 
+def _med(x: np.ndarray) -> float:
+    """The median of a small 1-D array (np.median's checks cost more than the work here)."""
+    x = np.asarray(x, np.float64).ravel()
+    n = len(x)
+    if n == 0:
+        return 0.0
+    k = n // 2
+    p = np.partition(x, k)
+    return float(p[k]) if n % 2 else 0.5 * float(p[k] + np.max(p[:k]))
+
+
 def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Row-wise linear interpolation of g (n, len(s)) on the uniform grid s at x (n, m); 0 outside."""
     f = (x - s[0]) / (s[1] - s[0])
@@ -128,8 +139,8 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     Sb = _scores(gb, s, e, delta_b)
     # a neighbour's stronger edge must not drag a pair off its part: cap each side's evidence at
     # its typical strength over the lines
-    Sa = np.minimum(Sa, 1.2 * float(np.median(Sa.max(axis=1))))
-    Sb = np.minimum(Sb, 1.2 * float(np.median(Sb.max(axis=1))))
+    Sa = np.minimum(Sa, 1.2 * _med(Sa.max(axis=1)))
+    Sb = np.minimum(Sb, 1.2 * _med(Sb.max(axis=1)))
     km = np.arange(-M, M + 1)
     kh = np.arange(H0, H1 + 1)
     ia = R + km[None, :] + kh[:, None]
@@ -160,8 +171,8 @@ def _robust(res: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
     w = np.zeros(len(res))
     for g in np.unique(groups):
         sel = groups == g
-        r = res[sel] - np.median(res[sel])
-        sc = max(1.4826 * float(np.median(np.abs(r))), 1e-4)
+        r = res[sel] - _med(res[sel])
+        sc = max(1.4826 * _med(np.abs(r)), 1e-4)
         q = r / (4.0 * sc)
         w[sel] = np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
     return w
@@ -194,7 +205,7 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.n
 
 
 def _strong(strength: np.ndarray) -> np.ndarray:
-    return strength > 0.25 * float(np.median(strength))
+    return strength > 0.25 * _med(strength)
 
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
@@ -221,7 +232,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
             oka, okb = _strong(sa), _strong(sb)
             if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
-                ma, mb = float(np.median(ea[oka])), float(np.median(eb[okb]))
+                ma, mb = _med(ea[oka]), _med(eb[okb])
                 init[k] = (ma - mb) / 2, (ma + mb) / 2
             pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
             side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
@@ -379,7 +390,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             coef = np.linalg.lstsq(A * wts[:, None], mid * wts, rcond=None)[0]
             wts = _robust(mid - A @ coef)
         rms = float(np.sqrt(np.sum(wts * (mid - A @ coef) ** 2) / max(wts.sum(), 1)))
-        width_seen = float(np.median(wid[wts > 0])) if np.any(wts > 0) else float(np.median(wid))
+        width_seen = _med(wid[wts > 0]) if np.any(wts > 0) else _med(wid)
         mid0 = 0.5 * sum(_rod_silhouette_offsets(r, lat_C, b))
         c = c + (coef[0] - mid0) * v
         yaw = yaw + math.atan(coef[1])

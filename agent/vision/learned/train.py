@@ -8,6 +8,7 @@ of parts), and L1 on the regression channels weighted by the target Gaussian (of
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -47,6 +48,7 @@ class TrainResult:
     model: RotatedBoxNet
     losses: list[float]
     seconds: float
+    steps: int = 0
 
 
 class ProgressBar:
@@ -77,9 +79,20 @@ class ProgressBar:
             self.stream.flush()
 
 
+def _lr_at(progress: float, max_lr: float, warmup: float = 0.1) -> float:
+    """One cycle: linear warm-up to `max_lr`, then cosine down to 1/100 of it."""
+    if progress < warmup:
+        return max_lr * (0.04 + 0.96 * progress / warmup)
+    t = min(1.0, (progress - warmup) / (1 - warmup))
+    return max_lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
 def train(samples: list[tuple[np.ndarray, list[PixelBox]]], n_classes: int, epochs: int, seed: int,
           batch: int = 16, lr: float = 3e-3, width: int = 32,
-          progress: Callable[[str, int], ProgressBar] | None = None) -> TrainResult:
+          progress: Callable[[str, int], ProgressBar] | None = None, max_seconds: float | None = None) -> TrainResult:
+    """`epochs` passes, or fewer when `max_seconds` runs out first: the learning rate follows
+    whichever of the two (steps done, time spent) is further along, so a time budget still ends
+    with the schedule's low learning rate (a shared machine's speed is not known in advance)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = RotatedBoxNet(n_classes, width)
@@ -87,16 +100,26 @@ def train(samples: list[tuple[np.ndarray, list[PixelBox]]], n_classes: int, epoc
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     steps_per_epoch = max(1, len(samples) // batch)
     total = epochs * steps_per_epoch
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=0.1)
     H, W = samples[0][0].shape[:2]
     oh, ow = H // STRIDE, W // STRIDE
     losses = []
     t0 = time.monotonic()
     bar = progress("training", total) if progress else None
+    step = 0
+    done = False
     for ep in range(epochs):
         order = rng.permutation(len(samples))
         run = 0.0
+        n_run = 0
         for b in range(steps_per_epoch):
+            frac = step / total
+            if max_seconds is not None:
+                frac = max(frac, (time.monotonic() - t0) / max_seconds)
+            if frac >= 1.0:
+                done = True
+                break
+            for group in opt.param_groups:
+                group["lr"] = _lr_at(frac, lr)
             idx = order[b * batch:(b + 1) * batch]
             xs, hs, rs, ws = [], [], [], []
             for i in idx:
@@ -113,15 +136,19 @@ def train(samples: list[tuple[np.ndarray, list[PixelBox]]], n_classes: int, epoc
             opt.zero_grad()
             loss.backward()
             opt.step()
-            sched.step()
+            step += 1
             run += float(loss.detach())
+            n_run += 1
             if bar:
-                bar.update(1, f"epoch {ep + 1}/{epochs} loss {run / (b + 1):.3f}")
-        losses.append(run / steps_per_epoch)
+                bar.update(1, f"epoch {ep + 1}/{epochs} loss {run / n_run:.3f}")
+        if n_run:
+            losses.append(run / n_run)
+        if done:
+            break
     if bar:
         bar.close()
     model.eval()
-    return TrainResult(model=model, losses=losses, seconds=time.monotonic() - t0)
+    return TrainResult(model=model, losses=losses, seconds=time.monotonic() - t0, steps=step)
 
 
 def export_onnx(model: RotatedBoxNet, path, classes: list[str], grid: RectifiedGrid, extra: dict | None = None) -> None:
