@@ -34,7 +34,7 @@ from schemas.config import ObjectSpec
 
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
-END_WIN_M = 0.008  # a rod's ends: the network's length is the least certain
+END_SPAN_M = 0.025  # how far a rod's centre may move along its axis in the first pass
 ITERATIONS = {"box": 1, "cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
 
@@ -349,13 +349,12 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
-               nominal_d: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
+               nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     for it in range(iterations):
         win = WIN_M[min(it, len(WIN_M) - 1)]
         s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
-        end_win = END_WIN_M if it == 0 else WIN_M[-1]
         r = diameter / 2
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
@@ -407,30 +406,27 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         k_bot = (Hc - r) / Hc
         tip_lat = -lat_C * (k_top - 1.0)
         lats = tip_lat + np.linspace(-0.3, 0.3, 5) * r
-        se = np.arange(-end_win - 0.004, end_win + 0.004 + DS_M / 2, DS_M)
-        ends = []
+        # both ends together: the length within its tolerance, the centre anywhere within the span
+        # (the network's length is its least certain output); each end's evidence at distance a
+        # from the current centre: its disc's top (camera's foot inside the end), or top and bottom
+        span = END_SPAN_M if it == 0 else WIN_M[-1]
+        de = DS_M / 2
+        a_grid = np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + de / 2, de)
+        se = np.arange(0.0, float(a_grid[-1]) * k_top + 0.006, DS_M)
+        ev = []
         for sign in (1.0, -1.0):
-            A_est = sign * length / 2
-            cand = A_est + sign * np.arange(-end_win, end_win + DS_M / 4, DS_M / 2)
-            far = sign * (A_est - ax_C) > 0  # the camera's foot lies inside this end
-            a_top = ax_C + (cand - ax_C) * k_top
-            a_bot = ax_C + (cand - ax_C) * k_bot
-            a_ref = ax_C + (A_est - ax_C) * (k_top if far else k_bot)
-            origins = c + a_ref * u + lats[:, None] * v
-            g = sp.gradient(origins, sign * u, se, r).mean(axis=0)
-            pos_top = sign * (a_top - a_ref)
-            pos_bot = sign * (a_bot - a_ref)
-            score = np.interp(pos_top, se, g) if far else np.interp(pos_top, se, g) + np.interp(pos_bot, se, g)
-            top = float(score.max())
-            score = score - 0.1 * top * np.abs(cand - A_est) / end_win
-            kbest = int(np.argmax(score))
-            off = 0.0
-            if 0 < kbest < len(cand) - 1:
-                aa, bb, cc = score[kbest - 1], score[kbest], score[kbest + 1]
-                den = aa - 2 * bb + cc
-                if den < 0:
-                    off = 0.5 * (aa - cc) / den
-            ends.append(cand[kbest] + off * (cand[1] - cand[0]))
+            A = sign * a_grid
+            far = sign * (A - ax_C) > 0  # the camera's foot lies inside this end
+            pos_top = sign * (ax_C + (A - ax_C) * k_top)
+            pos_bot = sign * (ax_C + (A - ax_C) * k_bot)
+            g = sp.gradient(c + lats[:, None] * v, sign * u, se, r).mean(axis=0)
+            ev.append(np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g)))
+        tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at a_grid[i], − end at −a_grid[j]
+        length_ok = np.abs(a_grid[:, None] + a_grid[None, :] - nominal_L) <= 0.06 * nominal_L
+        shift_ok = np.abs(a_grid[:, None] - a_grid[None, :]) <= 2 * span
+        tot = np.where(length_ok & shift_ok, tot, -np.inf)
+        i, j = np.unravel_index(int(np.argmax(tot)), tot.shape)
+        ends = [float(a_grid[i]), -float(a_grid[j])]
         a_plus, a_minus = ends
         c = c + 0.5 * (a_plus + a_minus) * u
         length = a_plus - a_minus
@@ -459,14 +455,20 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
     shape = spec.resolved_shape
     out = None
     if shape == "rod":
-        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m)
+        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
         nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
         out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)
-    if out is None or not all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad)) \
-            or math.hypot(out.x_m - cx, out.y_m - cy) > 0.5 * max(width, 0.005) + 0.006:
+    ok = out is not None and all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad))
+    if ok:  # the fit stayed on the network's part: across it within its half width, along it within the search
+        d = np.array([out.x_m - cx, out.y_m - cy])
+        u = np.array([math.cos(box.yaw_rad), math.sin(box.yaw_rad)])
+        along, across = abs(float(d @ u)), abs(float(d[0] * -u[1] + d[1] * u[0]))
+        reach = END_SPAN_M if shape == "rod" else WIN_M[0]
+        ok = across <= 0.5 * max(width, 0.005) + 0.006 and along <= reach + 0.006
+    if not ok:
         top = spec.thickness_m
         return Refined(float(cx), float(cy), top, box.yaw_rad, float(length), float(width), math.nan, False)
     return out
