@@ -572,6 +572,12 @@ def render(cfg: CellConfig, scene: Scene, rng: np.random.Generator | None = None
     """The BGR uint8 image (`camera.height` × `camera.width`) of `scene` and its ground truth.
     `rng` draws the sensor noise (none when `noise` is false or `scene.noise_std` is 0).
     `supersample`² sub-samples anti-alias each edge pixel."""
+    img, lens = render_radiance(cfg, scene, supersample=supersample)
+    return sensor(img, scene.blur_px, scene.noise_std if noise else 0.0, rng), truth_of(cfg, scene, lens)
+
+
+def render_radiance(cfg: CellConfig, scene: Scene, *, supersample: int = 4) -> tuple[np.ndarray, Lens]:
+    """The scene's light reaching each pixel (float32 (H, W, 3), 0..255 scale), before the sensor."""
     tr = _Tracer(cfg, scene)
     W, H = tr.lens.width, tr.lens.height
     pix = tr.lens.pixels32
@@ -590,15 +596,19 @@ def render(cfg: CellConfig, scene: Scene, rng: np.random.Generator | None = None
         sub_rays = _Rays(*tr.dirs(xn, yn), u=u, v=v)
         sub = tr.shade(tr.trace(sub_rays), sub_rays)
         colour[edges] = sub.reshape(edges.size, S * S, 3).mean(axis=1)
-    img = colour.reshape(H, W, 3)
-    if scene.blur_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), scene.blur_px)
-    if noise and scene.noise_std > 0:
+    return colour.reshape(H, W, 3), tr.lens
+
+
+def sensor(img: np.ndarray, blur_px: float, noise_std: float, rng: np.random.Generator | None) -> np.ndarray:
+    """Optical blur (Gaussian σ px), sensor noise (σ grey levels), rounding to uint8."""
+    if blur_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+    if noise_std > 0:
         rng = rng if rng is not None else np.random.default_rng(0)
-        img += sensor_noise(img.shape, rng) * np.float32(scene.noise_std)
-    img += np.float32(0.5)
+        img = img + sensor_noise(img.shape, rng) * np.float32(noise_std)
+    img = img + np.float32(0.5)
     np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8), truth_of(cfg, scene, tr.lens)
+    return img.astype(np.uint8)
 
 
 def _wrap_pi(a: float) -> float:

@@ -1,11 +1,12 @@
 """The synthetic camera: renders a table with pucks, bars and ArUco markers through a known camera
 pose and lens, and knows the ground truth of every object it renders.
 
-Rendering is exact ray casting, not a drawing tuned to the detector: every image pixel is split
-into `SUPERSAMPLE`² sub-samples; each sub-sample's ray (lens distortion inverted, so the image is
-distorted exactly as `cv2.projectPoints` distorts) is intersected with the table plane, the
-markers and each object's solid (a cylinder or a box standing on the table). The pixel value is the
-mean over its sub-samples (anti-aliasing), then lighting gradient, optical blur and sensor noise.
+Rendering is exact ray casting, not a drawing tuned to the detector (`agent.vision.camera.render`):
+each pixel's ray (lens distortion inverted, so the image is distorted exactly as
+`cv2.projectPoints` distorts) is intersected with the table plane, the markers and every object's
+solid (a cylinder or a box standing on the table, a rod lying on it) together, the nearest surface
+winning; pixels on an edge are cast again with `SUPERSAMPLE`² sub-samples and averaged
+(anti-aliasing), then lighting gradient, optical blur and sensor noise.
 
 Frames: the **table frame** has the table surface at z = 0 and +z up towards the camera; in the
 simulated cell it is the robot base frame. `T_table_camera` maps camera-frame points into it.
@@ -31,10 +32,7 @@ from schemas.base import now_ns
 from schemas.config import CellConfig, ObjectSpec, SyntheticObject
 from schemas.errors import CameraError
 
-SUPERSAMPLE = 8  # sub-samples per pixel side for objects (64 per pixel)
-SUPERSAMPLE_MARKER = 4
-MARKER_WHITE = 235.0
-MARKER_BLACK = 25.0
+SUPERSAMPLE = 8  # sub-samples per side of each edge pixel (64 per pixel)
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
 
 
@@ -139,67 +137,6 @@ class _Lens:
         return px.reshape(-1, 2)
 
 
-def _roi(lens: _Lens, T_camera_table: np.ndarray, pts_table: np.ndarray, margin_px: int
-         ) -> tuple[int, int, int, int] | None:
-    p_cam = (T_camera_table[:3, :3] @ pts_table.T).T + T_camera_table[:3, 3]
-    if np.any(p_cam[:, 2] <= 1e-6):
-        return None
-    px = lens.project(T_camera_table, pts_table)
-    x0 = max(int(math.floor(px[:, 0].min())) - margin_px, 0)
-    y0 = max(int(math.floor(px[:, 1].min())) - margin_px, 0)
-    x1 = min(int(math.ceil(px[:, 0].max())) + margin_px + 1, lens.width)
-    y1 = min(int(math.ceil(px[:, 1].max())) + margin_px + 1, lens.height)
-    if x1 <= x0 or y1 <= y0:
-        return None
-    return x0, y0, x1, y1
-
-
-def _rays(lens: _Lens, T_table_camera: np.ndarray, roi: tuple[int, int, int, int], s: int):
-    """Ray directions (table frame) of the s x s sub-samples of every pixel of `roi`."""
-    x0, y0, x1, y1 = roi
-    offs = (np.arange(s) + 0.5) / s - 0.5
-    us = (np.arange(x0, x1)[:, None] + offs[None, :]).ravel()
-    vs = (np.arange(y0, y1)[:, None] + offs[None, :]).ravel()
-    uu, vv = np.meshgrid(us, vs)
-    xn, yn = lens.normalized(uu, vv)
-    R = T_table_camera[:3, :3]
-    dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-    dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-    dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-    return dx, dy, dz
-
-
-def _pool(a: np.ndarray, s: int) -> np.ndarray:
-    """Mean over s x s blocks: sub-samples -> pixels."""
-    h, w = a.shape[0] // s, a.shape[1] // s
-    return a.reshape(h, s, w, s).mean(axis=(1, 3))
-
-
-def _segment_hits_box(ax, ay, bx, by, hx: float, hy: float) -> np.ndarray:
-    """Does the 2-D segment a->b meet the box |x| <= hx, |y| <= hy? (Liang-Barsky, vectorized)."""
-    t0 = np.zeros_like(ax)
-    t1 = np.ones_like(ax)
-    for a, b, h in ((ax, bx, hx), (ay, by, hy)):
-        d = b - a
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ta = (-h - a) / d
-            tb = (h - a) / d
-        lo = np.where(d != 0, np.minimum(ta, tb), np.where(np.abs(a) <= h, -np.inf, np.inf))
-        hi = np.where(d != 0, np.maximum(ta, tb), np.where(np.abs(a) <= h, np.inf, -np.inf))
-        t0 = np.maximum(t0, lo)
-        t1 = np.minimum(t1, hi)
-    return t0 <= t1
-
-
-def _segment_hits_disc(ax, ay, bx, by, r: float) -> np.ndarray:
-    dx, dy = bx - ax, by - ay
-    dd = dx * dx + dy * dy
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.clip(np.where(dd > 0, -(ax * dx + ay * dy) / dd, 0.0), 0.0, 1.0)
-    px, py = ax + t * dx, ay + t * dy
-    return px * px + py * py <= r * r
-
-
 # ----------------------------------------------------------------------------- rendering
 
 
@@ -211,28 +148,40 @@ def render_scene(cfg: CellConfig, objects: Sequence[SceneObject | SyntheticObjec
 
     Returns the BGR uint8 image (`camera.height` x `camera.width`) and its ground truth. Markers
     of `cfg.workspace` are drawn when `markers` is true. `rng` draws the sensor noise.
+
+    The objects are ray-cast together by `agent.vision.camera.render` (the nearest surface wins:
+    a taller object hides what is behind it), each in its configured colour, lit from straight
+    above (top faces show the colour, side walls `wall_shade` of it), on the flat `table_bgr`.
     """
+    from agent.vision.camera.render import (
+        Lighting,
+        Material,
+        Part,
+        Scene,
+        TableLook,
+        render_radiance,
+        sensor,
+    )
+
     syn = cfg.synthetic
     T_tc = np.asarray(syn.T_table_camera if T_table_camera is None else T_table_camera, dtype=float)
-    T_ct = np.linalg.inv(T_tc)
-    C = T_tc[:3, 3]
     lens = _Lens(cfg)
     W, H = cfg.camera.width, cfg.camera.height
     if rng is None:
         rng = np.random.default_rng(syn.seed)
     scene = [_as_scene_object(cfg, o) for o in objects]
-
-    img = np.empty((H, W, 3), np.float32)
-    img[:] = np.asarray(syn.table_bgr, np.float32)
-    table = np.asarray(syn.table_bgr, np.float32)
+    parts = tuple(_as_part(o, Material(tuple(float(c) for c in default_color_bgr(o.spec)), 0.0), Part) for o in scene)
+    look = Scene(T_table_camera=T_tc, parts=parts, table=TableLook(tuple(float(c) for c in syn.table_bgr)),
+                 light=Lighting(brightness=1.0, ambient=syn.wall_shade, direction=(0.0, 0.0, 1.0)),
+                 noise_std=0.0, blur_px=0.0, markers=markers)
+    img, _ = render_radiance(cfg, look, supersample=SUPERSAMPLE)
 
     markers_px: dict[int, tuple[float, float]] = {}
     if markers and cfg.workspace is not None:
-        markers_px = _render_markers(cfg, img, lens, T_tc, T_ct, table)
-
-    truths = []
-    for obj in scene:
-        truths.append(_render_object(cfg, img, lens, T_tc, T_ct, C, obj))
+        T_ct = np.linalg.inv(T_tc)
+        for m in cfg.workspace.markers:
+            markers_px[m.id] = tuple(float(v) for v in lens.project(T_ct, np.array([[m.x_m, m.y_m, 0.0]]))[0])
+    truths = [_object_truth(lens, T_tc, obj) for obj in scene]
 
     # lighting: a linear gradient across the image (multiplicative)
     g = syn.light_gradient
@@ -244,8 +193,21 @@ def render_scene(cfg: CellConfig, objects: Sequence[SceneObject | SyntheticObjec
         img = cv2.GaussianBlur(img, (0, 0), syn.blur_px)
     if noise and syn.noise_std > 0:
         img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(syn.noise_std)
-    out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    out = sensor(img, 0.0, 0.0, None)
     return out, SceneTruth(T_table_camera=T_tc, objects=tuple(truths), markers_px=markers_px)
+
+
+def _as_part(obj: SceneObject, material, part_cls):
+    """The renderer's solid of a configured object (its x along `width_m`, as `SceneObject.yaw_rad`)."""
+    spec = obj.spec
+    shape = spec.resolved_shape
+    if shape == "cylinder":
+        dims = (spec.width_m, spec.width_m, spec.thickness_m)
+    elif shape == "rod":
+        dims = (spec.width_m, spec.height_m, spec.height_m)
+    else:
+        dims = (spec.width_m, spec.height_m, spec.thickness_m)
+    return part_cls(spec.name, shape, obj.x_m, obj.y_m, obj.yaw_rad, *dims, material, base_z_m=obj.base_z_m)
 
 
 def _as_scene_object(cfg: CellConfig, o: SceneObject | SyntheticObject) -> SceneObject:
@@ -258,10 +220,9 @@ def _as_scene_object(cfg: CellConfig, o: SceneObject | SyntheticObject) -> Scene
     return SceneObject(spec=spec, x_m=o.x_m, y_m=o.y_m, yaw_rad=o.yaw_rad)
 
 
-def _render_object(cfg: CellConfig, img: np.ndarray, lens: _Lens, T_tc: np.ndarray, T_ct: np.ndarray,
-                   C: np.ndarray, obj: SceneObject) -> ObjectTruth:
+def _object_truth(lens: _Lens, T_tc: np.ndarray, obj: SceneObject) -> ObjectTruth:
+    T_ct = np.linalg.inv(T_tc)
     spec = obj.spec
-    shape = spec.resolved_shape
     hx, hy = spec.width_m / 2, spec.height_m / 2
     z_top, z_bot = obj.top_z_m, obj.base_z_m
     c, s = math.cos(obj.yaw_rad), math.sin(obj.yaw_rad)
@@ -271,85 +232,16 @@ def _render_object(cfg: CellConfig, img: np.ndarray, lens: _Lens, T_tc: np.ndarr
     centre_top = np.array([obj.x_m, obj.y_m, z_top])
     p_cam = T_ct[:3, :3] @ centre_top + T_ct[:3, 3]
     uv = lens.project(T_ct, centre_top[None])[0]
-    roi = _roi(lens, T_ct, box3, margin_px=3)
+    box_cam = box3 @ T_ct[:3, :3].T + T_ct[:3, 3]
     full = lens.project(T_ct, box3)
-    visible = bool(np.all(p_cam[2] > 0) and full[:, 0].min() >= 0 and full[:, 1].min() >= 0
+    visible = bool(np.all(box_cam[:, 2] > 0) and full[:, 0].min() >= 0 and full[:, 1].min() >= 0
                    and full[:, 0].max() <= lens.width - 1 and full[:, 1].max() <= lens.height - 1)
-    truth = ObjectTruth(
-        label=spec.name, shape=shape,
+    return ObjectTruth(
+        label=spec.name, shape=spec.resolved_shape,
         position_table_m=(float(obj.x_m), float(obj.y_m), float(z_top)), yaw_table_rad=float(obj.yaw_rad),
         position_camera_m=(float(p_cam[0]), float(p_cam[1]), float(p_cam[2])),
         yaw_camera_rad=yaw_in_camera(T_tc, obj.yaw_rad), pixel_uv=(float(uv[0]), float(uv[1])),
         visible=visible)
-    if roi is None:
-        return truth
-    S = SUPERSAMPLE
-    dx, dy, dz = _rays(lens, T_tc, roi, S)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lt = (z_top - C[2]) / dz
-        lb = (z_bot - C[2]) / dz
-    # points where each ray crosses the top and the bottom plane, in the object frame
-    def local(lam):
-        px, py = C[0] + lam * dx - obj.x_m, C[1] + lam * dy - obj.y_m
-        return c * px + s * py, -s * px + c * py
-
-    tx, ty = local(lt)
-    bx, by = local(lb)
-    ok = (lt > 0) & (lb > 0)
-    if shape == "cylinder":
-        r = hx
-        top = ok & (tx * tx + ty * ty <= r * r)
-        solid = ok & _segment_hits_disc(tx, ty, bx, by, r)
-    else:
-        top = ok & (np.abs(tx) <= hx) & (np.abs(ty) <= hy)
-        solid = ok & _segment_hits_box(tx, ty, bx, by, hx, hy)
-    wall = solid & ~top
-    a_top = _pool(top.astype(np.float32), S)
-    a_wall = _pool(wall.astype(np.float32), S)
-    col = np.asarray(default_color_bgr(spec), np.float32)
-    x0, y0, x1, y1 = roi
-    patch = img[y0:y1, x0:x1]
-    rest = (1.0 - a_top - a_wall)[..., None]
-    patch[:] = patch * rest + a_top[..., None] * col + a_wall[..., None] * (col * cfg.synthetic.wall_shade)
-    return truth
-
-
-def _render_markers(cfg: CellConfig, img: np.ndarray, lens: _Lens, T_tc: np.ndarray, T_ct: np.ndarray,
-                    table: np.ndarray) -> dict[int, tuple[float, float]]:
-    ws = cfg.workspace
-    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, ws.aruco_dict))
-    n = dictionary.markerSize + 2  # cells per side, black border included
-    side = ws.marker_size_m
-    cell = side / n
-    quiet = side / 2 + cell  # half side of the white square around the marker
-    C = T_tc[:3, 3]
-    out = {}
-    for m in ws.markers:
-        bits = cv2.aruco.generateImageMarker(dictionary, m.id, n).astype(np.float32) / 255.0
-        sq = np.array([[m.x_m + sx * quiet, m.y_m + sy * quiet, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
-        out[m.id] = tuple(float(v) for v in lens.project(T_ct, np.array([[m.x_m, m.y_m, 0.0]]))[0])
-        roi = _roi(lens, T_ct, sq, margin_px=2)
-        if roi is None:
-            continue
-        S = SUPERSAMPLE_MARKER
-        dx, dy, dz = _rays(lens, T_tc, roi, S)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = -C[2] / dz
-        px = C[0] + lam * dx - m.x_m
-        py = C[1] + lam * dy - m.y_m
-        valid = lam > 0
-        col_i = np.floor((px + side / 2) / cell).astype(np.intp)
-        row_i = np.floor((side / 2 - py) / cell).astype(np.intp)
-        inside = valid & (col_i >= 0) & (col_i < n) & (row_i >= 0) & (row_i < n)
-        in_quiet = valid & (np.abs(px) <= quiet) & (np.abs(py) <= quiet)
-        level = np.where(inside, bits[np.clip(row_i, 0, n - 1), np.clip(col_i, 0, n - 1)], 1.0)
-        grey = MARKER_BLACK + (MARKER_WHITE - MARKER_BLACK) * level
-        a_marker = _pool(in_quiet.astype(np.float32), S)
-        v_marker = _pool(np.where(in_quiet, grey, 0.0).astype(np.float32), S)
-        x0, y0, x1, y1 = roi
-        patch = img[y0:y1, x0:x1]
-        patch[:] = patch * (1.0 - a_marker)[..., None] + v_marker[..., None]
-    return out
 
 
 # ----------------------------------------------------------------------------- scenes
