@@ -198,3 +198,20 @@ def test_parts_cast_shadows_away_from_the_light(cfg):
     assert beyond == pytest.approx(200, abs=1)
     no_shadow, _ = render(cfg, replace(scene, light=replace(light, shadow=0.0)))
     assert no_shadow[v, int(u - r_px - shadow_px / 2), 0] == pytest.approx(200, abs=1)
+
+
+def test_the_synthetic_cameras_scenes_occlude_too():
+    from agent.vision.camera.synthetic import SceneObject, render_scene
+    from schemas.config import ObjectSpec
+    from tests.vision._vision_helpers import camera_cfg
+
+    cfg = camera_cfg(dist=(0, 0, 0, 0, 0), noise_std=0.0, light_gradient=0.0, blur_px=0.0)
+    tall = ObjectSpec(name="tall", width_m=0.04, height_m=0.04, thickness_m=0.08, color_bgr=(0, 200, 0))
+    flat = ObjectSpec(name="flat", width_m=0.06, height_m=0.02, thickness_m=0.01, color_bgr=(0, 0, 200))
+    # far off axis (camera above x = 0.35): the tall puck on the camera side hides the bar's near end
+    scene = [SceneObject(flat, 0.62, 0.0, 0.0), SceneObject(tall, 0.565, 0.0)]  # 5 mm apart
+    a, _ = render_scene(cfg, scene, noise=False)
+    b, _ = render_scene(cfg, scene[::-1], noise=False)
+    assert np.array_equal(a, b)
+    alone, _ = render_scene(cfg, scene[:1], noise=False)
+    assert int((a[..., 2] > 100).sum()) < int((alone[..., 2] > 100).sum()) - 20
