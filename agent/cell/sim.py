@@ -109,6 +109,14 @@ class Cell:
     results: list[JobResult] = field(default_factory=list)
 
 
+def _absolute_model_path(base: dict[str, Any], config_path: Path) -> None:
+    """The cells' configs are written into the work folder: a model path relative to the config
+    file given (`[detector] model`, the learned detector's) must become absolute first."""
+    det = base.get("detector")
+    if isinstance(det, dict) and isinstance(det.get("model"), str) and not Path(det["model"]).is_absolute():
+        det["model"] = str((Path(config_path).resolve().parent / det["model"]).resolve())
+
+
 def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints: list[str],
                      journal_path: Path, vision_rate_hz: float | None, watchdog_hz: float | None = None) -> str:
     """The TOML of one simulated cell: the base config with its cell id, mock host and endpoints."""
@@ -163,6 +171,7 @@ class Simulation:
             self.base = tomllib.loads(read_config_text(path))
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"config {path} is not valid TOML: {e}") from None
+        _absolute_model_path(self.base, path)
         self.cfg0 = parse_config(self.base, str(path))
         if not self.cfg0.objects:
             raise ConfigError(f"config {path}: [[objects]] is empty: the simulation needs a part to deliver")
