@@ -12,6 +12,7 @@ import pytest
 
 from agent.vision.camera import solids
 from agent.vision.camera.render import (
+    Lens,
     Lighting,
     Material,
     Part,
@@ -215,3 +216,29 @@ def test_the_synthetic_cameras_scenes_occlude_too():
     assert np.array_equal(a, b)
     alone, _ = render_scene(cfg, scene[:1], noise=False)
     assert int((a[..., 2] > 100).sum()) < int((alone[..., 2] > 100).sum()) - 20
+
+
+def test_a_tilted_distorted_top_face_is_rendered_where_it_projects(cfg):
+    # white top, black walls and table: the white mass is the top face alone; its area and centroid
+    # match the polygon of the face's densely projected outline (lens distortion and tilt included)
+    lens = Lens(cfg)
+    for k in range(2):
+        rng = np.random.default_rng(k)
+        T = look_at_pose((0.2, 0.15, 0.0), float(rng.uniform(0.55, 0.85)), math.radians(float(rng.uniform(5, 20))),
+                         float(rng.uniform(-3, 3)), float(rng.uniform(-3, 3)))
+        x, y, yaw = float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.08, 0.22)), float(rng.uniform(-3, 3))
+        bar = Part("bar", "box", x, y, yaw, 0.060, 0.020, 0.010, WHITE)
+        img, _ = render(cfg, Scene(T, (bar,), TableLook((0.0, 0.0, 0.0)), Lighting(ambient=0.0), noise_std=0.0,
+                                   blur_px=0.0, markers=False))
+        w = img[..., 0].astype(float) / 255.0
+        vs, us = np.mgrid[0:w.shape[0], 0:w.shape[1]]
+        t = np.linspace(0.0, 1.0, 400, endpoint=False)
+        outline = np.concatenate([np.c_[-0.03 + 0.06 * t, -0.01 + 0 * t], np.c_[0.03 + 0 * t, -0.01 + 0.02 * t],
+                                  np.c_[0.03 - 0.06 * t, 0.01 + 0 * t], np.c_[-0.03 + 0 * t, 0.01 - 0.02 * t]])
+        c, s = math.cos(yaw), math.sin(yaw)
+        pts = np.c_[x + c * outline[:, 0] - s * outline[:, 1], y + s * outline[:, 0] + c * outline[:, 1],
+                    np.full(len(outline), 0.010)]
+        m = cv2.moments(lens.project(np.linalg.inv(T), pts).astype(np.float32))
+        assert w.sum() == pytest.approx(m["m00"], rel=5e-4)
+        centroid = ((w * us).sum() / w.sum(), (w * vs).sum() / w.sum())
+        assert centroid == pytest.approx((m["m10"] / m["m00"], m["m01"] / m["m00"]), abs=0.02)
