@@ -196,9 +196,13 @@ def remap_flat(src: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np
         return np.zeros((0, *src.shape[2:]), src.dtype)
     cols = 1024
     rows = -(-n // cols)
-    mx = np.zeros(rows * cols, np.float32)
-    my = np.zeros(rows * cols, np.float32)
-    mx[:n], my[:n] = x.ravel(), y.ravel()
+    if n == rows * cols:  # a whole image of 1024-multiple pixels: no padded copies
+        mx = np.ascontiguousarray(x, np.float32).reshape(rows, cols)
+        my = np.ascontiguousarray(y, np.float32).reshape(rows, cols)
+    else:
+        mx = np.zeros(rows * cols, np.float32)
+        my = np.zeros(rows * cols, np.float32)
+        mx[:n], my[:n] = x.ravel(), y.ravel()
     out = cv2.remap(src, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
     return out.reshape(rows * cols, *src.shape[2:])[:n]
 
@@ -360,7 +364,7 @@ class _Tracer:
         C = self.C
         dx, dy, dz = rays.dx, rays.dy, rays.dz
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (-C[2] / dz.astype(np.float64))
+            t = np.float32(-C[2]) / dz.astype(np.float32, copy=False)  # float32: 0.05 um at 1 m
         t[~(t > 0)] = np.inf
         key = np.zeros(dx.shape, np.int32)  # KEY_TABLE
         ws = self.cfg.workspace
@@ -371,7 +375,7 @@ class _Tracer:
             side = ws.marker_size_m
             cell = side / n
             quiet = side / 2 + cell
-            ts = t[sel]
+            ts = t[sel].astype(np.float64)
             lx = C[0] + ts * dx[sel] - m.x_m
             ly = C[1] + ts * dy[sel] - m.y_m
             in_quiet = (np.abs(lx) <= quiet) & (np.abs(ly) <= quiet)
@@ -451,7 +455,8 @@ class _Tracer:
         sc = self.scene
         L = sc.light
         C = self.C
-        t = np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32)
+        t = hits.t.copy()
+        t[~np.isfinite(t)] = 0.0
         px = np.float32(C[0]) + t * rays.dx
         py = np.float32(C[1]) + t * rays.dy
         gx, gy = math.cos(L.gradient_dir_rad), math.sin(L.gradient_dir_rad)
