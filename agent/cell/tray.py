@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.vision.camera.render import Part, polygons_overlap
+from agent.vision.camera.parts import Part, polygons_overlap
 from agent.vision.camera.scene import FAMILY, place_parts, sample_part
 from schemas.config import CellConfig
 from schemas.errors import ConfigError, PickcellError

@@ -82,7 +82,7 @@ def scene_from_world(cfg: CellConfig, world: dict[str, Any]) -> list[SceneObject
 
 
 def _material(look: dict[str, Any] | None, key: str, fallback: tuple[float, float, float]):
-    from agent.vision.camera.render import Material
+    from agent.vision.camera.parts import Material
 
     bgr = (look or {}).get(key)
     spec = float((look or {}).get("specular", 0.08))
@@ -92,7 +92,7 @@ def _material(look: dict[str, Any] | None, key: str, fallback: tuple[float, floa
 
 def bin_scene_from_world(cfg: CellConfig, world: dict[str, Any]):
     """The bin cell's world as a `render.Scene` in the workspace frame (see module docstring)."""
-    from agent.vision.camera.render import Lighting, Part, Scene, TableLook
+    from agent.vision.camera.parts import Lighting, Part, Scene, TableLook
 
     T_base_ws = np.asarray(cfg.handeye.T_base_workspace, float)
     T_ws_base = np.linalg.inv(T_base_ws)

@@ -1,6 +1,6 @@
 """The scene renderer: several solids on a textured table, nearest surface wins, lit and shaded.
 
-A `Scene` is everything one image depends on: the camera pose, the parts (rods, boxes, standing
+A `Scene` (`agent.vision.camera.parts`) is everything one image depends on: the camera pose, the parts (rods, boxes, standing
 cylinders, each with its own material; a rod may carry a cap of another material over part of its
 length), the table's look, the light and the sensor. `render(cfg, scene, rng)` ray-casts it
 through `cfg.camera`'s intrinsics and distortion and returns the BGR image and its ground truth.
@@ -29,12 +29,24 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from agent.vision.camera import solids
+from agent.vision.camera.lens import Lens, remap_flat
+from agent.vision.camera.parts import (  # noqa: F401 - the renderer's API names them too
+    Lighting,
+    Material,
+    Part,
+    PartTruth,
+    RenderTruth,
+    Scene,
+    TableLook,
+    parts_overlap,
+    polygons_overlap,
+)
 from schemas.config import CellConfig
 
 MARKER_WHITE = 235.0
@@ -42,192 +54,6 @@ MARKER_BLACK = 25.0
 KEY_TABLE, KEY_PAPER, KEY_INK = 0, 1, 2  # surface keys below the parts' (parts: 8 + 16·i + face [+ 4 cap])
 KEY_SHADOW_TABLE, KEY_SHADOW_PART = 3, 8  # added to a key in a part's shadow
 SHADOW_EPS_M = 1e-6
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-
-
-# ----------------------------------------------------------------------------- the scene
-
-
-@dataclass(frozen=True)
-class Material:
-    """A surface: `bgr` its colour (0..255) as a face-up surface looks under nominal light,
-    `specular` the strength of its highlight (0..1 of full white), `shininess` its Blinn-Phong exponent."""
-
-    bgr: tuple[float, float, float]
-    specular: float = 0.05
-    shininess: float = 20.0
-
-
-@dataclass(frozen=True)
-class Part:
-    """One solid lying on the table, in the table frame.
-
-    `x_m, y_m`: footprint centre; `yaw_rad`: direction of its length (local +x) from table +x.
-    `length_m` × `width_m`: the footprint (rod: length × diameter, puck: diameter × diameter);
-    `height_m`: its height above `base_z_m` (rod: the diameter). `cap`/`cap_fraction`: a rod's cap
-    covers that fraction of its length at its +x end.
-    """
-
-    label: str
-    shape: str  # "rod" | "box" | "cylinder"
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    length_m: float
-    width_m: float
-    height_m: float
-    body: Material
-    cap: Material | None = None
-    cap_fraction: float = 0.0
-    base_z_m: float = 0.0
-
-    @property
-    def top_z_m(self) -> float:
-        return self.base_z_m + self.height_m
-
-    def footprint_xy(self, n_circle: int = 24) -> np.ndarray:
-        """The footprint polygon (table frame, (K, 2), counter-clockwise); a circle is the
-        circumscribed `n_circle`-gon (so a gap measured on polygons is never too small)."""
-        if self.shape == "cylinder":
-            r = self.length_m / 2 / math.cos(math.pi / n_circle)
-            a = np.arange(n_circle) * (2 * math.pi / n_circle)
-            pts = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-        else:
-            hx, hy = self.length_m / 2, self.width_m / 2
-            pts = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        return pts @ np.array([[c, s], [-s, c]]) + [self.x_m, self.y_m]
-
-
-@dataclass(frozen=True)
-class TableLook:
-    """The table (tray) surface: a colour with a mild texture (relative amplitude, feature size)."""
-
-    bgr: tuple[float, float, float] = (170.0, 170.0, 170.0)
-    texture_amplitude: float = 0.0  # relative albedo variation (std), e.g. 0.03
-    texture_scale_m: float = 0.004  # size of the texture's blotches
-    texture_seed: int = 0  # which texture (a few are cached: keep to small integers)
-    texture_offset_m: tuple[float, float] = (0.0, 0.0)  # where on the tiled texture the table origin lies
-
-
-@dataclass(frozen=True)
-class Lighting:
-    """Directional light plus ambient. `direction` points from the table towards the light (unit,
-    table frame). `brightness` scales everything; `gradient` is the relative change of the light
-    over `gradient_span_m` along `gradient_dir_rad` (about `gradient_centre_xy`)."""
-
-    brightness: float = 1.0
-    ambient: float = 0.5
-    direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    gradient: float = 0.0
-    gradient_dir_rad: float = 0.0
-    gradient_centre_xy: tuple[float, float] = (0.0, 0.0)
-    gradient_span_m: float = 0.5
-    shadow: float = 0.0  # parts cast shadows: this share of the direct light is blocked in them (0: none)
-
-
-@dataclass(frozen=True)
-class Scene:
-    T_table_camera: np.ndarray
-    parts: tuple[Part, ...] = ()
-    table: TableLook = TableLook()
-    light: Lighting = Lighting()
-    noise_std: float = 2.0
-    blur_px: float = 0.5
-    markers: bool = True
-
-
-@dataclass(frozen=True)
-class PartTruth:
-    """Ground truth of one rendered part.
-
-    `position_table_m`: the centre of its top (rod: the middle of its top line, z = diameter; box,
-    puck: the top face's centre) in the table (= workspace) frame; `yaw_table_rad`: direction of the
-    long axis, in (-pi, pi]; `length_m` >= `width_m`: the footprint. `pixel_uv`: that centre
-    projected into the (distorted) image; `visible`: the part lies wholly inside the image.
-    Field names shared with `synthetic.ObjectTruth` (label, shape, position_*, yaw_*, pixel_uv,
-    visible), so code written for that reads these too."""
-
-    label: str
-    shape: str
-    position_table_m: tuple[float, float, float]
-    yaw_table_rad: float
-    length_m: float
-    width_m: float
-    position_camera_m: tuple[float, float, float]
-    yaw_camera_rad: float
-    pixel_uv: tuple[float, float]
-    visible: bool
-
-
-@dataclass(frozen=True)
-class RenderTruth:
-    T_table_camera: np.ndarray
-    objects: tuple[PartTruth, ...] = ()
-    markers_px: dict[int, tuple[float, float]] = field(default_factory=dict)
-
-
-# ----------------------------------------------------------------------------- the lens
-
-
-@functools.lru_cache(maxsize=4)
-def _pixel_grid(K_key: tuple[float, ...], dist_key: tuple[float, ...], width: int, height: int
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Undistorted normalized coordinates (x, y) of every pixel centre (H, W) and a map
-    over [-2, W+2) x [-2, H+2) for sub-pixel lookups ((H+4, W+4, 2) float32)."""
-    K = np.array(K_key, dtype=float).reshape(3, 3)
-    us, vs = np.meshgrid(np.arange(-2, width + 2, dtype=np.float64), np.arange(-2, height + 2, dtype=np.float64))
-    if any(dist_key):
-        pts = np.stack([us.ravel(), vs.ravel()], axis=1).reshape(-1, 1, 2)
-        norm = cv2.undistortPoints(pts, K, np.array(dist_key), criteria=_UNDISTORT_CRITERIA)
-        norm = norm.reshape(height + 4, width + 4, 2)
-    else:
-        norm = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1]], axis=-1)
-    full = norm[2:-2, 2:-2]
-    full.setflags(write=False)
-    grid = norm.astype(np.float32)
-    return full, grid
-
-
-def remap_flat(src: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np.ndarray:
-    """Bilinear lookups of `src` at the flat positions (x, y) (cv2.remap wants 2-D maps under 32767 rows)."""
-    n = x.size
-    if n == 0:
-        return np.zeros((0, *src.shape[2:]), src.dtype)
-    cols = 1024
-    rows = -(-n // cols)
-    if n == rows * cols:  # a whole image of 1024-multiple pixels: no padded copies
-        mx = np.ascontiguousarray(x, np.float32).reshape(rows, cols)
-        my = np.ascontiguousarray(y, np.float32).reshape(rows, cols)
-    else:
-        mx = np.zeros(rows * cols, np.float32)
-        my = np.zeros(rows * cols, np.float32)
-        mx[:n], my[:n] = x.ravel(), y.ravel()
-    out = cv2.remap(src, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-    return out.reshape(rows * cols, *src.shape[2:])[:n]
-
-
-class Lens:
-    def __init__(self, cfg: CellConfig) -> None:
-        cam = cfg.camera
-        self.K = cam.camera_matrix()
-        self.dist = cam.dist_coeffs()
-        self.width, self.height = cam.width, cam.height
-        self.pixels, self._grid = _pixel_grid(tuple(self.K.ravel()), tuple(self.dist), cam.width, cam.height)
-        self.pixels32 = self._grid[2:-2, 2:-2]
-
-    def normalized(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted normalized coordinates at sub-pixel positions (flat arrays); bilinear in the
-        smooth undistortion map (cv2.remap resolves 1/32 px: exact for sub-samples at 1/8 px steps)."""
-        out = remap_flat(self._grid, np.asarray(u, np.float64) + 2.0, np.asarray(v, np.float64) + 2.0,
-                         cv2.BORDER_REPLICATE)
-        return out[:, 0].astype(np.float64), out[:, 1].astype(np.float64)
-
-    def project(self, T_camera_table: np.ndarray, pts_table: np.ndarray) -> np.ndarray:
-        rvec, _ = cv2.Rodrigues(T_camera_table[:3, :3])
-        px, _ = cv2.projectPoints(np.asarray(pts_table, float).reshape(-1, 1, 3), rvec,
-                                  T_camera_table[:3, 3].astype(float), self.K, self.dist)
-        return px.reshape(-1, 2)
 
 
 # ----------------------------------------------------------------------------- tracing
@@ -654,20 +480,3 @@ def truth_of(cfg: CellConfig, scene: Scene, lens: Lens | None = None) -> RenderT
         for m in cfg.workspace.markers:
             markers_px[m.id] = tuple(float(x) for x in lens.project(T_ct, np.array([[m.x_m, m.y_m, 0.0]]))[0])
     return RenderTruth(T_table_camera=T_tc, objects=tuple(objs), markers_px=markers_px)
-
-
-def parts_overlap(a: Part, b: Part) -> bool:
-    """Do two footprints overlap (touching, gap 0, is not overlap)? Separating-axis test of convex polygons."""
-    pa, pb = a.footprint_xy(), b.footprint_xy()
-    return polygons_overlap(pa, pb)
-
-
-def polygons_overlap(pa: np.ndarray, pb: np.ndarray, eps: float = 1e-9) -> bool:
-    for poly in (pa, pb):
-        edges = np.roll(poly, -1, axis=0) - poly
-        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
-        for nrm in normals:
-            a, b = pa @ nrm, pb @ nrm
-            if a.max() <= b.min() + eps or b.max() <= a.min() + eps:
-                return False
-    return True

@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from agent.vision.camera.render import (
+from agent.vision.camera.parts import (
     Lighting,
     Material,
     Part,
@@ -33,8 +33,8 @@ from agent.vision.camera.render import (
     Scene,
     TableLook,
     polygons_overlap,
-    render,
 )
+from agent.vision.camera.render import render
 from agent.vision.camera.synthetic import markers_in_view
 from schemas.config import CellConfig, ObjectSpec
 from schemas.errors import CameraError
