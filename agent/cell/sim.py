@@ -357,7 +357,12 @@ class Simulation:
         s = self.cfg0.sim
         delivery_id = f"{cell.cell_id}-s{self.seed}-d{k + 1}"
         part_id = f"part-{delivery_id}"
-        layout = self.tray.layout(rng) if self.tray is not None else None
+        try:
+            layout = self.tray.layout(rng) if self.tray is not None else None
+        except PickcellError as e:  # no room for a free grasp in the tray: nothing was placed
+            res = JobResult(cell.cell_id, delivery_id, "failed", reason=str(e))
+            cell.results.append(res)
+            return res
         pose = layout.delivered.pose if layout is not None else self.random_pose(rng)
         res = JobResult(cell.cell_id, delivery_id, "failed", part_pose=pose)
         cell.results.append(res)
@@ -365,7 +370,7 @@ class Simulation:
         try:
             self._check_alive(cell)
             if layout is not None:
-                tray_ids = self._lay_tray(cell, part_id, layout)
+                self._lay_tray(cell, part_id, layout, tray_ids)
                 res.tray_parts = len(tray_ids)
             t_drop = time.monotonic()
             if layout is not None:
@@ -394,15 +399,14 @@ class Simulation:
                 self._clear_part(cell, tid)
         return res
 
-    def _lay_tray(self, cell: Cell, part_id: str, layout: Any) -> list[str]:
-        """The parts already lying in the tray before the drop (the bin cell)."""
-        ids = []
+    def _lay_tray(self, cell: Cell, part_id: str, layout: Any, placed: list[str]) -> None:
+        """The parts already lying in the tray before the drop (the bin cell); each id goes into
+        `placed` as soon as it is in the world (cleared after the delivery, whatever happens)."""
         for j, p in enumerate(layout.clutter):
             tid = f"{part_id}-tray{j + 1}"
             w, d, h = p.size_m
             cell.mock.control.place_part(tid, p.label, p.pose, width_m=w, depth_m=d, thickness_m=h, look=p.look)
-            ids.append(tid)
-        return ids
+            placed.append(tid)
 
     def run_cell(self, cell: Cell) -> None:
         rng = np.random.default_rng([self.seed, cell.index])
