@@ -300,7 +300,8 @@ class _Tracer:
             tex = _table_texture(sc.table.texture_seed, sc.table.texture_scale_m)
             f = tex.sample(px + np.float32(sc.table.texture_offset_m[0]), py + np.float32(sc.table.texture_offset_m[1]))
             base = level * np.maximum(1.0 + np.float32(sc.table.texture_amplitude) * f, 0.0)
-        colour = base[:, None] * self.albedo[0][None, :]
+        a0 = self.albedo[0]
+        colour = cv2.merge([base * a0[0], base * a0[1], base * a0[2]]).reshape(-1, 3)  # 3x a numpy broadcast
         other = np.flatnonzero(hits.mat != 0)
         colour[other] = self.albedo[hits.mat[other]] * level[other, None]
         idx = hits.part_idx
