@@ -51,6 +51,7 @@ from schemas.config import CellConfig
 
 MARKER_WHITE = 235.0
 MARKER_BLACK = 25.0
+MARKER_SQUARE_RATIO = 1.5  # each marker is printed on a white square this many times its side (60 mm for 40 mm)
 KEY_TABLE, KEY_PAPER, KEY_INK = 0, 1, 2  # surface keys below the parts' (parts: 8 + 16·i + face [+ 4 cap])
 KEY_SHADOW_TABLE, KEY_SHADOW_PART = 3, 8  # added to a key in a part's shadow
 SHADOW_EPS_M = 1e-6
@@ -148,8 +149,8 @@ class _Tracer:
 
     def _marker_boxes(self) -> list[tuple[int, int, int, int] | None]:
         out = []
-        for m, _bits, n in self.markers:
-            q = self.cfg.workspace.marker_size_m * (0.5 + 1.0 / n)
+        for m, _bits, _n in self.markers:
+            q = self.cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2
             pts = np.array([[m.x_m + sx * q, m.y_m + sy * q, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
             out.append(self._box_of(pts, 2))
         return out
@@ -200,7 +201,7 @@ class _Tracer:
                 continue
             side = ws.marker_size_m
             cell = side / n
-            quiet = side / 2 + cell
+            quiet = side * MARKER_SQUARE_RATIO / 2
             ts = t[sel].astype(np.float64)
             lx = C[0] + ts * dx[sel] - m.x_m
             ly = C[1] + ts * dy[sel] - m.y_m

@@ -270,7 +270,9 @@ def markers_in_view(cfg: CellConfig, T_table_camera: np.ndarray, margin_px: floa
         return True
     lens = _Lens(cfg)
     T_ct = np.linalg.inv(np.asarray(T_table_camera, float))
-    half = cfg.workspace.marker_size_m * 0.75
+    from agent.vision.camera.render import MARKER_SQUARE_RATIO
+
+    half = cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2
     pts = np.array([[m.x_m + sx * half, m.y_m + sy * half, 0.0] for m in cfg.workspace.markers
                     for sx in (-1, 1) for sy in (-1, 1)])
     p_cam = pts @ T_ct[:3, :3].T + T_ct[:3, 3]
@@ -297,8 +299,9 @@ def random_scene(cfg: CellConfig, rng: np.random.Generator, count: int,
     x_lo, y_lo, x_hi, y_hi = visible_table_region(cfg, T_tc)
     keep_out = []  # (x, y, radius)
     if cfg.workspace is not None:
-        n = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.workspace.aruco_dict)).markerSize + 2
-        r_m = (cfg.workspace.marker_size_m / 2 + cfg.workspace.marker_size_m / n) * math.sqrt(2)
+        from agent.vision.camera.render import MARKER_SQUARE_RATIO
+
+        r_m = cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2 * math.sqrt(2)  # the white square's corner
         keep_out = [(m.x_m, m.y_m, r_m) for m in cfg.workspace.markers]
     placed: list[SceneObject] = []
     for i in range(count):
