@@ -230,7 +230,8 @@ class _Tracer:
         part_idx = np.flatnonzero(hit_part)
         shadowed = self._shadows(rays, t, key) if self.scene.light.shadow > 0 else None
         if shadowed is not None:
-            key += np.where(shadowed, np.where(key < 8, KEY_SHADOW_TABLE, KEY_SHADOW_PART), 0).astype(np.int32)
+            sh = np.flatnonzero(shadowed)
+            key[sh] += np.where(key[sh] < 8, KEY_SHADOW_TABLE, KEY_SHADOW_PART).astype(np.int32)
         return _Hits(t, key, mat, part_idx, normals[part_idx], shadowed)
 
     def _shadows(self, rays: _Rays, t: np.ndarray, key: np.ndarray) -> np.ndarray:
@@ -294,8 +295,8 @@ class _Tracer:
         lit = None  # the direct light's share reaching each point (1, or 1 - shadow in a shadow)
         if hits.shadowed is not None:
             lit = np.where(hits.shadowed, np.float32(1.0 - L.shadow), np.float32(1.0))
-            flat_ambient = np.float32(L.ambient)
-            level = level * (flat_ambient + (np.float32(1.0) - flat_ambient) * lit)
+            sh = np.flatnonzero(hits.shadowed)  # face up in a shadow: the ambient and what the shadow lets by
+            level[sh] *= np.float32(L.ambient + (1.0 - L.ambient) * (1.0 - L.shadow))
         base = level
         if sc.table.texture_amplitude > 0:
             tex = _table_texture(sc.table.texture_seed, sc.table.texture_scale_m)
