@@ -1,0 +1,461 @@
+"""Each box refined on the image edges inside it, and posed in the workspace frame.
+
+The network's box is coarse (a few mm). Here the part is measured on the camera image itself:
+lines across each expected edge are sampled from the image (bilinear, through the lens model) on
+the plane of the edge's height, the colour gradient magnitude along each line (all three channels:
+colour agnostic) gives the edge evidence, and the part's model is fitted to it, sub-pixel.
+
+Heights and walls (the table is the workspace plane z = 0; the camera centre C at height Hc):
+- bar (a box of height t): the top face's edges lie on z = t. On a side facing the camera's foot
+  the bottom edge shows too, displaced by δ = (C − X)·n · t / Hc outside the top edge (the wall
+  between them); the side's top edge is where the evidence G(e) + G(e + δ) is best. A rectangle
+  (centre, yaw, length, width) is fitted to the top edge points.
+- puck (a standing cylinder of height t): the same on radial lines; the bottom rim appears as a
+  circle shifted towards the foot; a circle is fitted to the top rim points.
+- rod (a cylinder of diameter d lying on its side): its two long silhouette lines are tangent to
+  the cylinder; on the plane z = d/2 of its axis their midline is the axis (to < 0.05 mm for this
+  geometry) and their distance gives the diameter. Its ends are the end discs: where the camera's
+  foot lies between the ends, an end's extreme point is the top of its disc (z = d); past an end,
+  the disc faces the camera and its bottom (z = 0) is the extreme, with the disc's top as a second
+  edge inside. The position is the middle of the top line (z = d), straight above the axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from agent.vision.learned.decode import Box, wrap_half
+from agent.vision.learned.rectify import project_workspace
+from schemas.config import ObjectSpec
+
+DS_M = 0.00025  # sample spacing along a line
+WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
+END_WIN_M = 0.008  # a rod's ends: the network's length is the least certain
+ITERATIONS = {"box": 1, "cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
+
+
+@dataclass(frozen=True)
+class Refined:
+    x_m: float
+    y_m: float
+    z_m: float  # the top (rod: the top line) above the workspace plane
+    yaw_rad: float  # the long axis, (−π/2, π/2]
+    length_m: float
+    width_m: float
+    edge_rms_m: float  # residual of the fit (quality)
+    refined: bool  # False: the edges did not support a fit, the network's box is reported
+
+
+class EdgeSampler:
+    """Samples the camera image at workspace points, and gradient profiles along lines."""
+
+    def __init__(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, K: np.ndarray, dist: np.ndarray) -> None:
+        self.img = image_bgr
+        self.T = T_camera_workspace
+        self.K, self.dist = K, dist
+        T_wc = np.linalg.inv(T_camera_workspace)
+        self.C = T_wc[:3, 3]
+
+    def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
+        """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
+        shape = xy.shape[:-1]
+        pts = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), z_m)], axis=1)
+        uv = project_workspace(pts, self.T, self.K, self.dist).astype(np.float32)
+        out = cv2.remap(self.img, uv[None, :, 0], uv[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(*shape, 3).astype(np.float32)
+
+    def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float) -> np.ndarray:
+        """Colour gradient magnitude along lines origin + s·dir: (n_lines, len(s)) per metre of s."""
+        dirs = np.broadcast_to(dirs, origins.shape)
+        pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
+        v = self.colours(pts, z_m)
+        # derivative of a [1, 2, 1]-smoothed profile: [1, 2, 0, -2, -1] / 4 over 2 samples (per metre)
+        d = (v[:, 4:] + 2 * v[:, 3:-1] - 2 * v[:, 1:-3] - v[:, :-4]) / (8 * (s[1] - s[0]))
+        g = np.zeros(v.shape[:2], np.float32)
+        g[:, 2:-2] = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+        return g
+
+
+def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Row-wise linear interpolation of g (n, len(s)) on the uniform grid s at x (n, m); 0 outside."""
+    f = (x - s[0]) / (s[1] - s[0])
+    i0 = np.clip(np.floor(f).astype(np.intp), 0, len(s) - 2)
+    t = f - i0
+    a = np.take_along_axis(g, i0, axis=1)
+    b = np.take_along_axis(g, i0 + 1, axis=1)
+    v = a + (b - a) * t
+    return np.where((f >= 0) & (f <= len(s) - 1), v, 0.0)
+
+
+def _scores(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Per line, the evidence for the top edge at each offset of `e`: G(e), plus G(e + δ) where a
+    wall shows (δ > 0): (n_lines, len(e))."""
+    n = g.shape[0]
+    ee = np.broadcast_to(e[None, :], (n, len(e)))
+    score = _interp_rows(g, s, ee)
+    wall = delta > DS_M
+    if np.any(wall):
+        score[wall] += _interp_rows(g[wall], s, ee[wall] + delta[wall, None])
+    return score
+
+
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    den = a - 2 * b + c
+    return np.clip(np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
+
+
+def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
+                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1, size_bias: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Opposite edges together: line i of side a and line i of side b (outward offsets e_a, e_b
+    from the current estimate) are e_a = m_i + h, e_b = −m_i + h, with one size change h in
+    [h_lo, h_hi] for all lines (the part's size is known within its tolerance) and a shift m_i per
+    line. The weaker edge of a pair is held by the stronger one and the size. `size_bias` favours
+    the larger sizes of the range (a rod's silhouette is its outermost edge; its shading and
+    highlight make edges inside). Returns (e_a, e_b, strength_a, strength_b)."""
+    de = DS_M / 2
+    M = int(round(win / de))
+    H0, H1 = int(math.floor(h_lo / de)), int(math.ceil(h_hi / de))
+    if H1 < H0:
+        H0, H1 = H1, H0
+    R = M + max(abs(H0), abs(H1)) + 1
+    e = np.arange(-R, R + 1) * de
+    Sa = _scores(ga, s, e, delta_a)
+    Sb = _scores(gb, s, e, delta_b)
+    # a neighbour's stronger edge must not drag a pair off its part: cap each side's evidence at
+    # its typical strength over the lines
+    Sa = np.minimum(Sa, 1.2 * float(np.median(Sa.max(axis=1))))
+    Sb = np.minimum(Sb, 1.2 * float(np.median(Sb.max(axis=1))))
+    km = np.arange(-M, M + 1)
+    kh = np.arange(H0, H1 + 1)
+    ia = R + km[None, :] + kh[:, None]
+    ib = R - km[None, :] + kh[:, None]
+    tot = Sa[:, ia] + Sb[:, ib]  # (n, nh, nm)
+    top = tot.max(axis=(1, 2))
+    tot = tot - prior_weight * top[:, None, None] * (np.abs(km) / max(M, 1))[None, None, :]
+    if size_bias:
+        tot = tot + size_bias * top[:, None, None] * ((kh - kh.min()) / max(int(kh.max() - kh.min()), 1))[None, :, None]
+    best_m = tot.max(axis=2)  # (n, nh)
+    total = best_m.sum(axis=0)
+    j = int(np.argmax(total))
+    h = kh[j] + (float(_parabola(total[j - 1], total[j], total[j + 1])) if 0 < j < len(kh) - 1 else 0.0)
+    row = tot[:, j, :]
+    k = np.argmax(row, axis=1)
+    kk = np.clip(k, 1, len(km) - 2)
+    n = np.arange(len(k))
+    m = km[k] + np.where(k == kk, _parabola(row[n, kk - 1], row[n, kk], row[n, kk + 1]), 0.0)
+    ea, eb = (m + h) * de, (-m + h) * de
+    return ea, eb, Sa.max(axis=1), Sb.max(axis=1)
+
+
+def _robust(res: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+    """Tukey weights from residuals, per group (a side of a rectangle): each group's residuals about
+    its own median, scaled by their median absolute deviation (at least 0.1 mm)."""
+    if groups is None:
+        groups = np.zeros(len(res), np.intp)
+    w = np.zeros(len(res))
+    for g in np.unique(groups):
+        sel = groups == g
+        r = res[sel] - np.median(res[sel])
+        sc = max(1.4826 * float(np.median(np.abs(r))), 1e-4)
+        q = r / (4.0 * sc)
+        w[sel] = np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
+    return w
+
+
+# ----------------------------------------------------------------------------- bar
+
+
+def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, float] | None:
+    """Robust (Tukey-weighted per group) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
+    r = w = None
+    for _ in range(iterations):
+        r, J = residual_jac(x)
+        w = _robust(r, groups)
+        Jw = J * w[:, None]
+        A = Jw.T @ J
+        if w.sum() < J.shape[1] + 2:
+            return None
+        try:
+            dx = np.linalg.solve(A + 1e-12 * np.eye(len(x)), -Jw.T @ r)
+        except np.linalg.LinAlgError:
+            return None
+        x = x + dx
+        if np.abs(dx).max() < 1e-7:
+            break
+    r, _ = residual_jac(x)
+    w = _robust(r, groups)
+    return x, float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1.0)))
+
+
+def _strong(strength: np.ndarray) -> np.ndarray:
+    return strength > 0.25 * float(np.median(strength))
+
+
+def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
+               nominal: tuple[float, float], iterations: int = ITERATIONS["box"]) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        c = np.array([cx, cy])
+        pts, side_l = [], []
+        init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
+        for k, (n, half, tang, half_t, m, nom_half) in enumerate(
+                ((u, length / 2, v, width / 2, 6, nominal[0] / 2), (v, width / 2, u, length / 2, 12, nominal[1] / 2))):
+            a = np.linspace(-0.75, 0.75, m) * half_t
+            Oa = c + n * half + a[:, None] * tang
+            Ob = c - n * half + a[:, None] * tang
+            da = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0)
+            db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
+            s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
+            g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
+                            s, t_m)
+            ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
+            oka, okb = _strong(sa), _strong(sb)
+            if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
+                ma, mb = float(np.median(ea[oka])), float(np.median(eb[okb]))
+                init[k] = (ma - mb) / 2, (ma + mb) / 2
+            pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
+            side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
+        P, side = np.concatenate(pts), np.array(side_l)
+        if len(P) < 8 or len(set(side.tolist())) < 3:
+            return None
+        sign = np.where(side % 2 == 0, 1.0, -1.0)[:, None]
+        along = (side < 2)[:, None]
+        J = np.zeros((len(P), 5))
+        J[:, 3] = -(side < 2).astype(float)
+        J[:, 4] = -(side >= 2).astype(float)
+
+        def rj(x, P=P, sign=sign, along=along, J=J, side=side):
+            uu = np.array([math.cos(x[2]), math.sin(x[2])])
+            vv = np.array([-uu[1], uu[0]])
+            n = np.where(along, uu, vv) * sign
+            dn = np.where(along, vv, -uu) * sign
+            d = P - x[:2]
+            r = np.einsum("ij,ij->i", d, n) - np.where(side < 2, x[3], x[4])
+            J[:, 0:2] = -n
+            J[:, 2] = np.einsum("ij,ij->i", d, dn)
+            return r, J
+
+        c0 = c + init[0][0] * u + init[1][0] * v
+        x0 = np.array([c0[0], c0[1], yaw, length / 2 + init[0][1], width / 2 + init[1][1]])
+        fit = _gauss_newton(rj, x0, groups=side)
+        if fit is None:
+            return None
+        x, rms = fit
+        cx, cy, yaw, length, width = x[0], x[1], x[2], 2 * x[3], 2 * x[4]
+        if not (length > 0 and width > 0):
+            return None
+    if width > length:
+        length, width, yaw = width, length, yaw + math.pi / 2
+    return Refined(float(cx), float(cy), t_m, wrap_half(yaw), float(length), float(width), rms, True)
+
+
+# ----------------------------------------------------------------------------- puck
+
+
+def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, nominal_r: float,
+                iterations: int = ITERATIONS["cylinder"], n_angles: int = 40) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    phi = np.arange(n_angles) * (2 * math.pi / n_angles)
+    nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        c = np.array([cx, cy])
+        edge = c + radius * nrm
+        # the bottom rim seen on the top's plane: centre shifted towards the foot, radius shrunk
+        D = -(c - C[:2]) * t_m / Hc
+        rb = radius * (Hc - t_m) / Hc
+        nd = nrm @ D
+        disc = nd * nd - D @ D + rb * rb
+        delta = np.maximum(np.where(disc > 0, nd + np.sqrt(np.maximum(disc, 0.0)) - radius, 0.0), 0.0)
+        s = np.arange(-win - 0.001, win + float(delta.max()) + 0.001 + DS_M / 2, DS_M)
+        g = sp.gradient(edge, nrm, s, t_m)
+        half = n_angles // 2  # angle j and j + half are opposite: a pair
+        ea, eb, sa, sb = _pick_pairs(g[:half], g[half:], s, delta[:half], delta[half:], win,
+                                     nominal_r * 0.94 - radius, nominal_r * 1.06 - radius)
+        best, strength = np.concatenate([ea, eb]), np.concatenate([sa, sb])
+        ok = _strong(strength)
+        P = (edge + best[:, None] * nrm)[ok]
+        if len(P) < 12:
+            return None
+        J = np.empty((len(P), 3))
+        J[:, 2] = -1.0
+
+        def rj(x, P=P, J=J):
+            d = P - x[:2]
+            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+            J[:, 0] = -d[:, 0] / dist
+            J[:, 1] = -d[:, 1] / dist
+            return dist - x[2], J
+
+        fit = _gauss_newton(rj, np.array([cx, cy, radius]))
+        if fit is None:
+            return None
+        (cx, cy, radius), rms = fit
+        if radius <= 0:
+            return None
+    return Refined(float(cx), float(cy), t_m, 0.0, 2 * float(radius), 2 * float(radius), rms, True)
+
+
+# ----------------------------------------------------------------------------- rod
+
+
+def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]:
+    """The two silhouette lines' offsets on the axis plane, for a camera at lateral offset a and height
+    b above the axis (cross-section): roots of s²(b² − r²) + 2 a r² s − r²(a² + b²) = 0."""
+    A = b * b - r * r
+    disc = a * a * r * r + A * (a * a + b * b)
+    q = r * math.sqrt(max(disc, 0.0))
+    return (-a * r * r - q) / A, (-a * r * r + q) / A
+
+
+def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least-median-of-squares start for a robust line fit y = p0 + p1·x: the line through two
+    points with the smallest median residual; weights 1 for points near it, else 0."""
+    n = len(x)
+    i, j = np.triu_indices(n, 1)
+    dx = x[j] - x[i]
+    ok = np.abs(dx) > 1e-9
+    i, j, dx = i[ok], j[ok], dx[ok]
+    if len(i) == 0:
+        return np.ones(n)
+    p1 = (y[j] - y[i]) / dx
+    p0 = y[i] - p1 * x[i]
+    res = np.abs(y[None, :] - (p0[:, None] + p1[:, None] * x[None, :]))
+    med = np.median(res, axis=1)
+    k = int(np.argmin(med))
+    return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
+
+
+def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
+               nominal_d: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
+    C, Hc = sp.C, sp.C[2]
+    rms = 0.0
+    for it in range(iterations):
+        win = WIN_M[min(it, len(WIN_M) - 1)]
+        s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
+        end_win = END_WIN_M if it == 0 else WIN_M[-1]
+        r = diameter / 2
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        c = np.array([cx, cy])
+        lat_C = float((C[:2] - c) @ v)
+        ax_C = float((C[:2] - c) @ u)
+        b = Hc - r
+        s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, b)
+        # --- the long sides, on the axis plane z = r
+        m = 16
+        a = np.linspace(-0.8, 0.8, m) * length / 2
+        base = c + a[:, None] * u
+        g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
+                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r)
+        half_now = (s_hi - s_lo) / 2
+        lo_n, hi_n = (_rod_silhouette_offsets(nominal_d / 2 * f, lat_C, Hc - nominal_d / 2 * f) for f in (0.94, 1.06))
+        zero = np.zeros(m)
+        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win,
+                                               (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now,
+                                               size_bias=0.15)
+        ok = _strong(st_hi) & _strong(st_lo)
+        if ok.sum() < 4:
+            return None
+        hi = s_hi + e_hi[ok]
+        lo = s_lo - e_lo[ok]
+        mid = 0.5 * (hi + lo)
+        wid = hi - lo
+        # axis line: lateral = p0 + slope·a (robust), diameter from the silhouettes' separation
+        A = np.column_stack([np.ones(ok.sum()), a[ok]])
+        wts = _lmeds_line_weights(a[ok], mid)
+        for _it in range(4):
+            coef = np.linalg.lstsq(A * wts[:, None], mid * wts, rcond=None)[0]
+            wts = _robust(mid - A @ coef)
+        rms = float(np.sqrt(np.sum(wts * (mid - A @ coef) ** 2) / max(wts.sum(), 1)))
+        width_seen = float(np.median(wid[wts > 0])) if np.any(wts > 0) else float(np.median(wid))
+        mid0 = 0.5 * sum(_rod_silhouette_offsets(r, lat_C, b))
+        c = c + (coef[0] - mid0) * v
+        yaw = yaw + math.atan(coef[1])
+        # diameter: solve width(r) = width_seen (a fixed point; width ≈ 2r·sqrt(a² + b²)/b)
+        for _k in range(3):
+            lo_r, hi_r = _rod_silhouette_offsets(r, lat_C, Hc - r)
+            r = r * width_seen / max(hi_r - lo_r, 1e-6)
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-u[1], u[0]])
+        lat_C = float((C[:2] - c) @ v)
+        ax_C = float((C[:2] - c) @ u)
+        # --- the ends, along the axis on the plane z = r
+        k_top = (Hc - r) / (Hc - 2 * r)
+        k_bot = (Hc - r) / Hc
+        tip_lat = -lat_C * (k_top - 1.0)
+        lats = tip_lat + np.linspace(-0.3, 0.3, 5) * r
+        se = np.arange(-end_win - 0.004, end_win + 0.004 + DS_M / 2, DS_M)
+        ends = []
+        for sign in (1.0, -1.0):
+            A_est = sign * length / 2
+            cand = A_est + sign * np.arange(-end_win, end_win + DS_M / 4, DS_M / 2)
+            far = sign * (A_est - ax_C) > 0  # the camera's foot lies inside this end
+            a_top = ax_C + (cand - ax_C) * k_top
+            a_bot = ax_C + (cand - ax_C) * k_bot
+            a_ref = ax_C + (A_est - ax_C) * (k_top if far else k_bot)
+            origins = c + a_ref * u + lats[:, None] * v
+            g = sp.gradient(origins, sign * u, se, r).mean(axis=0)
+            pos_top = sign * (a_top - a_ref)
+            pos_bot = sign * (a_bot - a_ref)
+            score = np.interp(pos_top, se, g) if far else np.interp(pos_top, se, g) + np.interp(pos_bot, se, g)
+            top = float(score.max())
+            score = score - 0.1 * top * np.abs(cand - A_est) / end_win
+            kbest = int(np.argmax(score))
+            off = 0.0
+            if 0 < kbest < len(cand) - 1:
+                aa, bb, cc = score[kbest - 1], score[kbest], score[kbest + 1]
+                den = aa - 2 * bb + cc
+                if den < 0:
+                    off = 0.5 * (aa - cc) / den
+            ends.append(cand[kbest] + off * (cand[1] - cand[0]))
+        a_plus, a_minus = ends
+        c = c + 0.5 * (a_plus + a_minus) * u
+        length = a_plus - a_minus
+        diameter = 2 * r
+        cx, cy = float(c[0]), float(c[1])
+        if not (length > 0 and diameter > 0):
+            return None
+    return Refined(cx, cy, diameter, wrap_half(yaw), float(length), float(diameter), rms, True)
+
+
+# ----------------------------------------------------------------------------- dispatch
+
+
+def seen_height_m(spec: ObjectSpec) -> float:
+    """The height whose parallax the rectified image shows: the top face; a rod's axis."""
+    return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
+
+
+def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
+    """The part measured on the image; the network's box (parallax removed) if the edges fail."""
+    C, Hc = sp.C, sp.C[2]
+    h = seen_height_m(spec)
+    k = (Hc - h) / Hc  # the rectified plane z = 0 -> the plane z = h, along rays from C
+    cx, cy = C[0] + (box.x_m - C[0]) * k, C[1] + (box.y_m - C[1]) * k
+    length, width = box.length_m * k, box.width_m * k
+    shape = spec.resolved_shape
+    out = None
+    if shape == "rod":
+        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m)
+    elif shape == "cylinder":
+        out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
+    else:
+        nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
+        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)
+    if out is None or not all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad)) \
+            or math.hypot(out.x_m - cx, out.y_m - cy) > 0.5 * max(width, 0.005) + 0.006:
+        top = spec.thickness_m
+        return Refined(float(cx), float(cy), top, box.yaw_rad, float(length), float(width), math.nan, False)
+    return out
