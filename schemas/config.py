@@ -145,6 +145,7 @@ class WorkspaceConfig(Section):
     markers: tuple[Marker, ...] = Field(min_length=4)
     surface_offset_m: float = 0.0
     marker_size_m: float = Field(default=0.04, gt=0)  # printed side length (synthetic camera, pose checks)
+    marker_square_m: float | None = Field(default=None, gt=0)  # the white square each marker is printed on (synthetic camera); default: one cell of margin
 
     @field_validator("aruco_dict")
     @classmethod

@@ -51,10 +51,15 @@ from schemas.config import CellConfig
 
 MARKER_WHITE = 235.0
 MARKER_BLACK = 25.0
-MARKER_SQUARE_RATIO = 1.5  # each marker is printed on a white square this many times its side (60 mm for 40 mm)
 KEY_TABLE, KEY_PAPER, KEY_INK = 0, 1, 2  # surface keys below the parts' (parts: 8 + 16·i + face [+ 4 cap])
 KEY_SHADOW_TABLE, KEY_SHADOW_PART = 3, 8  # added to a key in a part's shadow
 SHADOW_EPS_M = 1e-6
+
+
+def marker_square_m(ws, cells: int) -> float:
+    """The side of the white square a marker is printed on: `[workspace] marker_square_m`, else the
+    marker with one cell of margin each side (`cells`: the marker's cells per side, border included)."""
+    return ws.marker_square_m if ws.marker_square_m is not None else ws.marker_size_m * (1.0 + 2.0 / cells)
 
 
 # ----------------------------------------------------------------------------- tracing
@@ -149,8 +154,8 @@ class _Tracer:
 
     def _marker_boxes(self) -> list[tuple[int, int, int, int] | None]:
         out = []
-        for m, _bits, _n in self.markers:
-            q = self.cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2
+        for m, _bits, n in self.markers:
+            q = marker_square_m(self.cfg.workspace, n) / 2
             pts = np.array([[m.x_m + sx * q, m.y_m + sy * q, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
             out.append(self._box_of(pts, 2))
         return out
@@ -201,7 +206,7 @@ class _Tracer:
                 continue
             side = ws.marker_size_m
             cell = side / n
-            quiet = side * MARKER_SQUARE_RATIO / 2
+            quiet = marker_square_m(ws, n) / 2
             ts = t[sel].astype(np.float64)
             lx = C[0] + ts * dx[sel] - m.x_m
             ly = C[1] + ts * dy[sel] - m.y_m

@@ -270,9 +270,7 @@ def markers_in_view(cfg: CellConfig, T_table_camera: np.ndarray, margin_px: floa
         return True
     lens = _Lens(cfg)
     T_ct = np.linalg.inv(np.asarray(T_table_camera, float))
-    from agent.vision.camera.render import MARKER_SQUARE_RATIO
-
-    half = cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2
+    half = max(cfg.workspace.marker_size_m * 0.75, (cfg.workspace.marker_square_m or 0.0) / 2)
     pts = np.array([[m.x_m + sx * half, m.y_m + sy * half, 0.0] for m in cfg.workspace.markers
                     for sx in (-1, 1) for sy in (-1, 1)])
     p_cam = pts @ T_ct[:3, :3].T + T_ct[:3, 3]
@@ -299,9 +297,10 @@ def random_scene(cfg: CellConfig, rng: np.random.Generator, count: int,
     x_lo, y_lo, x_hi, y_hi = visible_table_region(cfg, T_tc)
     keep_out = []  # (x, y, radius)
     if cfg.workspace is not None:
-        from agent.vision.camera.render import MARKER_SQUARE_RATIO
+        from agent.vision.camera.render import marker_square_m
 
-        r_m = cfg.workspace.marker_size_m * MARKER_SQUARE_RATIO / 2 * math.sqrt(2)  # the white square's corner
+        n = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.workspace.aruco_dict)).markerSize + 2
+        r_m = marker_square_m(cfg.workspace, n) / 2 * math.sqrt(2)  # the white square's corner
         keep_out = [(m.x_m, m.y_m, r_m) for m in cfg.workspace.markers]
     placed: list[SceneObject] = []
     for i in range(count):
