@@ -220,7 +220,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         pts, side_l = [], []
         init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
         for k, (n, half, tang, half_t, m, nom_half) in enumerate(
-                ((u, length / 2, v, width / 2, 5, nominal[0] / 2), (v, width / 2, u, length / 2, 9, nominal[1] / 2))):
+                ((u, length / 2, v, width / 2, 6, nominal[0] / 2), (v, width / 2, u, length / 2, 12, nominal[1] / 2))):
             a = np.linspace(-0.75, 0.75, m) * half_t
             Oa = c + n * half + a[:, None] * tang
             Ob = c - n * half + a[:, None] * tang
@@ -274,7 +274,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
 
 
 def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float, nominal_r: float,
-                iterations: int = ITERATIONS["cylinder"], n_angles: int = 32) -> Refined | None:
+                iterations: int = ITERATIONS["cylinder"], n_angles: int = 40) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     phi = np.arange(n_angles) * (2 * math.pi / n_angles)
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
@@ -364,7 +364,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         b = Hc - r
         s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, b)
         # --- the long sides, on the axis plane z = r
-        m = 12
+        m = 16
         a = np.linspace(-0.8, 0.8, m) * length / 2
         base = c + a[:, None] * u
         g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
