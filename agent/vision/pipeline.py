@@ -48,7 +48,7 @@ class Pipeline:
             self.workspace = WorkspaceLocator(cfg, track=track)
         self.learned = None
         if cfg.detector.kind == "learned":
-            self.learned = _learned_detector(cfg, self.workspace)
+            self.learned = _learned_detector(cfg, self.workspace, track)
         self.last_pose = None  # WorkspacePose of the last frame (workspace mode)
         self._labels = {o.name: i for i, o in enumerate(cfg.objects)}
 
@@ -61,6 +61,8 @@ class Pipeline:
             self.tracker.reset()
         if self.workspace is not None:
             self.workspace.reset()
+        if self.learned is not None:
+            self.learned.reset()
 
     def measure(self, image_bgr: np.ndarray) -> list[Measurement]:
         """Detect and measure every configured object (no filter), best first."""
@@ -147,11 +149,11 @@ class Pipeline:
         return px[0], (px[1] if spec.resolved_shape in ("box", "rod") else None)
 
 
-def _learned_detector(cfg: CellConfig, locator):  # noqa: ANN202
+def _learned_detector(cfg: CellConfig, locator, track: bool = True):  # noqa: ANN202
     """`[detector] kind = "learned"`: the rotated-box network (its model checked here, at start)."""
     from agent.vision.learned.detector import LearnedDetector
     from schemas.errors import ConfigError
 
     if locator is None:
         raise ConfigError('[detector] kind = "learned" needs a [workspace] table (the markers)')
-    return LearnedDetector(cfg, locator)
+    return LearnedDetector(cfg, locator, track=track)

@@ -239,3 +239,22 @@ def test_vision_agent_with_a_missing_model_exits_2_before_the_bus(tmp_path):
                         "--max-frames", "1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "file not found" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_unchanged_sees_through_noise_but_not_a_moved_part():
+    import cv2
+
+    from agent.vision.learned.detector import unchanged
+
+    rng = np.random.default_rng(5)
+    base = cv2.GaussianBlur(rng.uniform(60, 200, (176, 224, 3)).astype(np.float32), (0, 0), 3)
+    base[80:90, 100:130] = 40  # a dark bar (5 x 15 px at 2 mm/px)
+
+    def noisy(img):  # the camera's σ 3 after the rectification's area averaging (about 2.6 px a side)
+        return np.clip(img + rng.normal(0, 3 / 2.6, img.shape), 0, 255).astype(np.uint8)
+
+    assert unchanged(noisy(base), noisy(base))
+    moved = base.copy()
+    moved[80:90, 100:130] = base[80:90, 100:130] * 0 + cv2.GaussianBlur(base, (0, 0), 3)[80:90, 100:130]
+    moved[81:91, 101:131] = 40  # the bar moved by one pixel (2 mm) down and right
+    assert not unchanged(noisy(base), noisy(moved))

@@ -44,8 +44,24 @@ class LearnedMeasurement:
     refined: bool
 
 
+CHANGE_LEVEL = 4.0  # grey levels: a 5 x 5 mean of the rectified image's change above this is a change
+
+
+def unchanged(a: np.ndarray, b: np.ndarray, level: float = CHANGE_LEVEL) -> bool:
+    """Do two rectified images show the same scene? The largest 5 x 5 mean of the absolute change
+    (any channel) is below `level` — sensor noise averages out, a part that moved or came does not."""
+    if a.shape != b.shape:
+        return False
+    d = cv2.absdiff(a, b).max(axis=2)
+    return float(cv2.blur(d, (5, 5)).max()) < level
+
+
 class LearnedDetector:
-    def __init__(self, cfg: CellConfig, locator) -> None:  # noqa: ANN001 (a WorkspaceLocator)
+    """`track=True` (a fixed camera): when the rectified workspace did not change since the frame
+    last measured (`unchanged`), that frame's measurements are given back without running the
+    network and the refinement again (`reused` counts them); any change measures afresh."""
+
+    def __init__(self, cfg: CellConfig, locator, track: bool = True) -> None:  # noqa: ANN001 (a WorkspaceLocator)
         if cfg.workspace is None:
             raise ConfigError('[detector] kind = "learned" needs a [workspace] table (the markers)')
         if cfg.detector.model is None:
@@ -62,6 +78,13 @@ class LearnedDetector:
         self.last_boxes: list[Box] = []
         self.last_rectified: np.ndarray | None = None
         self._reason: str | None = None
+        self.track = track
+        self.reused = 0
+        self._measured: tuple[np.ndarray, list[LearnedMeasurement]] | None = None
+
+    def reset(self) -> None:
+        """A new, unrelated scene: measure the next frame afresh."""
+        self._measured = None
 
     def _say(self, reason: str | None) -> None:
         if reason != self._reason:
@@ -86,10 +109,15 @@ class LearnedDetector:
         det = self.cfg.detector
         rect = self.rectifier.rectify(image_bgr, T_camera_workspace)
         self.last_rectified = rect
+        if self.track and self._measured is not None and unchanged(rect, self._measured[0]):
+            self.reused += 1
+            return list(self._measured[1])
         out = self.model.infer(rect)
         boxes = nms(decode(out, self.grid, self.model.stride, len(self.specs), det.min_score), det.nms_iou)
         self.last_boxes = boxes
-        return self.refine_boxes(image_bgr, T_camera_workspace, boxes)
+        found = self.refine_boxes(image_bgr, T_camera_workspace, boxes)
+        self._measured = (rect, found)
+        return found
 
     def refine_boxes(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, boxes: list[Box]
                      ) -> list[LearnedMeasurement]:
