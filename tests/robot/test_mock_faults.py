@@ -144,7 +144,9 @@ def test_canary_pinned_ur_rtde_crashes_when_its_control_link_drops(fresh):
                     "needed; update this canary and the docs (docs/robot-agent.md and docs/mock-controller.md, "
                     "docs/notes/rtde-protocol.md, deployment constraints and signalling faults). Client output:\n"
                     f"{out[-2000:]}", pytrace=False)
-    assert "survived" not in out
+    # It died by a signal: in its reconnect loop within the window (most runs), or, on a loaded
+    # machine, after riding out the window, at disconnect() (seen in CI: "survived True False", then
+    # SIGSEGV). Either is the defect the supervised driver process contains.
     # how it died, as recorded above: in the reconnect loop, after re-uploading the script
     uploads = [e for e in fresh.control.events(since=t0, types=["program"]) if e["state"] == "playing"]
     assert "Reconnecting" in out, out[-2000:]

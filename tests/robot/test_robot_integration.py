@@ -296,8 +296,16 @@ def test_rtde_drop_mid_job_reconnects_and_next_job_succeeds(tmp_path, router_end
         mock.control.inject("drop_rtde", which=which)
         st = cell.wait_terminal("d1")
         assert st.state.value == "failed", st
-        wait_for(lambda: agent.arm.connected and agent.arm.generation > gen0, 20, what="driver restarted")
-        assert agent.arm.pid != pid0
+        if which == "receive":
+            wait_for(lambda: agent.arm.connected and agent.arm.generation > gen0, 20, what="driver restarted")
+            assert agent.arm.pid != pid0
+        else:
+            # ur_rtde's control client usually dies in its reconnect loop and the agent restarts the
+            # driver; on a loaded machine it may ride the drop out and reconnect by itself (the race
+            # tests/robot/test_mock_faults.py's canary records). Either way the arm must be back.
+            wait_for(lambda: agent.arm.connected and (agent.arm.generation > gen0
+                                                      or mock.control.world()["runtime_state"] == "PLAYING"), 20,
+                     what="the arm back (driver restarted, or the library reconnected with its program running)")
         for p in mock.control.world()["parts"]:
             mock.control.remove_part(p["part_id"])
         mock.control.place_part("p2", "red-puck", [*PART_TOP_BASE, 0, 0, 0], width_m=0.04, thickness_m=0.02)
