@@ -7,6 +7,7 @@ Logs go to stderr, data (JSON lines) to stdout. A user error prints one line on 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -108,6 +109,23 @@ def vision(
 
     run_vision(config, source=source, connect=connect or [], preview_dir=preview_dir, max_frames=max_frames,
                tls_dir=tls, identity=identity)
+    _exit_after_clean_stop(0)
+
+
+def _exit_after_clean_stop(code: int) -> None:
+    """End the process without the interpreter's finalization, once an agent has stopped cleanly
+    (its threads joined, its session closed). At finalization CPython ends a thread that still
+    wants the GIL with pthread_exit; inside a native library's catch-all (a Zenoh callback, an
+    OpenCV call) that forced unwind aborts the process ("FATAL: exception not rethrown", SIGABRT):
+    seen on the vision agent's SIGTERM under load. Nothing is left to flush but the standard streams."""
+    import logging
+    import os
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 @app.command()
