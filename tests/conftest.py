@@ -24,8 +24,15 @@ def pickcell_cmd() -> list[str]:
     return [sys.executable, "-m", "agent.cell.cli"]
 
 
+# A deadline is where a test calls the wait broken, never a pause: passing tests end as soon as the
+# condition holds. The suite runs 4 workers on 2 cores beside Chromium, torch and real-time mocks, so
+# each deadline gets this margin over what the wait takes on a quiet machine.
+DEADLINE_SCALE = 3.0
+
+
 def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: float = 0.01, what: str = "condition"):
-    """Poll `cond` until it returns a truthy value; fail the test after `timeout_s`."""
+    """Poll `cond` until it returns a truthy value; fail the test after `timeout_s` × DEADLINE_SCALE."""
+    timeout_s *= DEADLINE_SCALE
     deadline = time.monotonic() + timeout_s
     while True:
         value = cond()
