@@ -388,6 +388,20 @@ class Simulation:
         yaw = float(rng.uniform(-math.pi, math.pi))
         return [x, y, self.cfg0.mock.table_z_m + self.spec.thickness_m, 0.0, 0.0, yaw]
 
+    def conclude(self, cell: Cell, res: JobResult, part_id: str, pose: list[float], t0_s: float) -> None:
+        """Wait for the delivery's job to end and fill `res`: state, reason (with the controller's
+        story of a failure), cycle time since `t0_s` and the pick error."""
+        s = self.cfg0.sim
+        st = cell.tracker.wait_terminal(res.delivery_id, s.job_timeout_s)
+        res.cycle_s = time.monotonic() - t0_s
+        if st is None or not st.state.terminal:
+            res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
+        else:
+            res.status, res.reason = st.state.value, st.reason
+        res.pick_error_m = self._score(cell, part_id, pose, t0_s)
+        if res.status != JobState.LOADED.value:
+            res.reason = (res.reason or "") + self._controller_story(cell, t0_s)
+
     def _score(self, cell: Cell, part_id: str, pose: list[float], since_s: float) -> float | None:
         """Distance between the TCP at grasp (the gripper closing on this part) and its true grasp point."""
         grasp = np.array(pose[:3]) - np.array([0.0, 0.0, cell.cfg.pick.grasp_depth_m])
@@ -440,15 +454,7 @@ class Simulation:
                 cell.mock.control.place_part(part_id, self.label, pose, width_m=self.spec.width_m,
                                              depth_m=self.spec.height_m, thickness_m=self.spec.thickness_m)
             cell.tracker.deliver(delivery_id, label=self.label, timeout_s=s.ack_timeout_s)
-            st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
-            res.cycle_s = time.monotonic() - t_drop
-            if st is None or not st.state.terminal:
-                res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
-            else:
-                res.status, res.reason = st.state.value, st.reason
-            res.pick_error_m = self._score(cell, part_id, pose, t_drop)
-            if res.status != JobState.LOADED.value:
-                res.reason = (res.reason or "") + self._controller_story(cell, t_drop)
+            self.conclude(cell, res, part_id, pose, t_drop)
         except PickcellError as e:
             res.reason = str(e)
             log.error("%s %s: %s", cell.cell_id, delivery_id, e)

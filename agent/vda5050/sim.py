@@ -34,7 +34,6 @@ from agent.vda5050.broker import Mosquitto
 from agent.vda5050.drops import delivery_id_for
 from agent.vda5050.mqtt import MqttLink, MqttSettings
 from agent.vda5050.vehicle import SimVehicle
-from schemas.cell import JobState
 from schemas.errors import ConfigError, PickcellError
 from schemas.procs import cli_command
 from schemas.vda5050 import (
@@ -272,15 +271,7 @@ class VdaSimulation(Simulation):
             drop = self._wait_drop(vehicle, action_id, 60.0)
             if drop.action_status is not ActionStatus.FINISHED:
                 raise PickcellError(f"the vehicle's drop {action_id} failed: {drop.result_description}")
-            st = cell.tracker.wait_terminal(delivery_id, s.job_timeout_s)
-            res.cycle_s = time.monotonic() - t_order
-            if st is None or not st.state.terminal:
-                res.status, res.reason = "failed", f"no end state within {s.job_timeout_s} s"
-            else:
-                res.status, res.reason = st.state.value, st.reason
-            res.pick_error_m = self._score(cell, part_id, pose, t_order)
-            if res.status != JobState.LOADED.value:
-                res.reason = (res.reason or "") + self._controller_story(cell, t_order)
+            self.conclude(cell, res, part_id, pose, t_order)
         except PickcellError as e:
             res.reason = str(e)
             log.error("%s %s: %s", cell.cell_id, delivery_id, e)
