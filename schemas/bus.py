@@ -254,18 +254,7 @@ class ZenohBus:
     def subscribe_bytes(self, key: str, callback: Callable[[bytes], None], *,
                         max_bytes: int | None = None) -> Handle:
         """Raw payloads (e.g. the JPEG preview), undecoded, to `callback`; oversize ones refused."""
-        def on_sample(sample: Any) -> None:
-            try:
-                size = len(sample.payload)
-                if max_bytes is not None and size > max_bytes:
-                    _reject(key, "bytes", f"payload of {size} bytes is over the limit of {max_bytes}",
-                            self.rejected, self._warned)
-                    return
-                callback(sample.payload.to_bytes())
-            except Exception:
-                log.exception("subscriber callback for %s failed", key)
-
-        return _ZHandle(self.session.declare_subscriber(key, on_sample))
+        return self.subscribe_keyed(key, lambda _key, data: callback(data), max_bytes=max_bytes)
 
     def queryable(self, key: str, handler: QueryHandler, *, max_bytes: int | None = None) -> Handle:
         z = self._zenoh
