@@ -30,6 +30,7 @@ from typing import Any
 from fastapi import Body, Depends, FastAPI, HTTPException, Path
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 
 from agent.operator.actions import RobotLink
 from agent.operator.auth import Auth
@@ -89,19 +90,18 @@ def create_app(view: CellView, hub: EventHub, auth: Auth, link: RobotLink, *, id
     def stats() -> dict[str, Any]:
         return view.stats()
 
+    def latest(msg: BaseModel | None, what: str) -> Response:
+        if msg is None:
+            raise HTTPException(404, f"no {what} received yet")
+        return Response(msg.model_dump_json(), media_type="application/json")
+
     @app.get("/api/robot", dependencies=read)
     def robot() -> Response:
-        st = view.robot
-        if st is None:
-            raise HTTPException(404, "no RobotState received yet")
-        return Response(st.model_dump_json(), media_type="application/json")
+        return latest(view.robot, "RobotState")
 
     @app.get("/api/detections", dependencies=read)
     def detections() -> Response:
-        f = view.detections
-        if f is None:
-            raise HTTPException(404, "no DetectionFrame received yet")
-        return Response(f.model_dump_json(), media_type="application/json")
+        return latest(view.detections, "DetectionFrame")
 
     @app.get("/api/jobs/{job_id}/picture.jpg", dependencies=read)
     def picture(job_id: str = Path(pattern=KEY_CHUNK_PATTERN, max_length=72)) -> Response:
