@@ -63,20 +63,27 @@ def box(ox, oy, oz, dx, dy, dz, hx: float, hy: float, h: float):
     return t, nx, ny, nz, face
 
 
+def _circle_entry(ou, ov, du, dv, r: float):
+    """Where rays (ou, ov) + t (du, dv) enter the circle u² + v² = r² (a cylinder's side seen in its
+    cross-section): (t, hit), hit where the ray meets it in front of its origin."""
+    a = du * du + dv * dv
+    b = 2.0 * (ou * du + ov * dv)
+    c = ou * ou + ov * ov - r * r
+    disc = b * b - 4.0 * a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-b - np.sqrt(disc)) / (2.0 * a)
+    return t, (disc >= 0) & (a > 0) & (t > 0)
+
+
 @_quiet
 def standing_cylinder(ox, oy, oz, dx, dy, dz, r: float, h: float):
     """Cylinder x² + y² <= r², 0 <= z <= h (a puck standing on its face)."""
     t_top = _safe_div(h - oz, dz)
     px, py = ox + t_top * dx, oy + t_top * dy
     top_ok = (t_top > 0) & (px * px + py * py <= r * r)
-    a = dx * dx + dy * dy
-    b = 2.0 * (ox * dx + oy * dy)
-    c = ox * ox + oy * oy - r * r
-    disc = b * b - 4.0 * a * c
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t_side = (-b - np.sqrt(disc)) / (2.0 * a)
+    t_side, hit = _circle_entry(ox, oy, dx, dy, r)
     zs = oz + t_side * dz
-    side_ok = (disc >= 0) & (a > 0) & (t_side > 0) & (zs >= 0) & (zs <= h)
+    side_ok = hit & (zs >= 0) & (zs <= h)
     t_top = np.where(top_ok, t_top, INF)
     t_side = np.where(side_ok, t_side, INF)
     use_side = t_side < t_top
@@ -93,14 +100,9 @@ def standing_cylinder(ox, oy, oz, dx, dy, dz, r: float, h: float):
 def rod(ox, oy, oz, dx, dy, dz, half_length: float, r: float):
     """Cylinder y² + (z − r)² <= r², |x| <= half_length (lying on its side, touching the table)."""
     oz_c = oz - r
-    a = dy * dy + dz * dz
-    b = 2.0 * (oy * dy + oz_c * dz)
-    c = oy * oy + oz_c * oz_c - r * r
-    disc = b * b - 4.0 * a * c
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t_side = (-b - np.sqrt(disc)) / (2.0 * a)
+    t_side, hit = _circle_entry(oy, oz_c, dy, dz, r)
     xs = ox + t_side * dx
-    side_ok = (disc >= 0) & (a > 0) & (t_side > 0) & (np.abs(xs) <= half_length)
+    side_ok = hit & (np.abs(xs) <= half_length)
     t = np.where(side_ok, t_side, INF)
     ys, zs = oy + t_side * dy, oz_c + t_side * dz
     nx = np.zeros(dx.shape)
