@@ -123,6 +123,64 @@ def test_refinement_measures_each_class_to_a_fraction_of_a_millimetre(cfg):
     assert np.max(yaw_errs) < math.radians(1.0)
 
 
+def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(cfg):
+    """The network's centre and length are its least certain outputs: a rod's or a bar's box 15-25 mm
+    off along the axis (a cap's boundary or a neighbour's edge is then within the end search) is
+    put back on the part by where its long sides run (`_extent`), to within 1.5 mm."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned.refine import EdgeSampler, refine
+    from agent.vision.workspace import WorkspaceLocator
+
+    loc = WorkspaceLocator(cfg)
+    errs = []
+    for i in range(40):
+        if len(errs) >= 16:
+            break
+        rng = np.random.default_rng([4343, i])
+        img, truth = render_random(cfg, rng, labels=["marker", "bar"])
+        pose = loc.locate(img)
+        assert pose is not None
+        sp = EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+        C = sp.C
+        boxes = []
+        for o in truth.objects:
+            h = o.position_table_m[2] / 2 if o.shape == "rod" else o.position_table_m[2]
+            k = C[2] / (C[2] - h)
+            x, y = o.position_table_m[:2]
+            boxes.append(Box(0, 0.9, C[0] + (x - C[0]) * k, C[1] + (y - C[1]) * k, o.length_m * k, o.width_m * k,
+                             o.yaw_table_rad))
+        for j, o in enumerate(truth.objects):
+            if not o.visible:
+                continue
+            b = boxes[j]
+            off = rng.choice([-1.0, 1.0]) * rng.uniform(0.015, 0.025)
+            coarse = Box(0, 0.9, b.x_m + off * math.cos(b.yaw_rad), b.y_m + off * math.sin(b.yaw_rad),
+                         b.length_m * rng.uniform(0.96, 1.04), b.width_m, b.yaw_rad + rng.normal(0, 0.01))
+            r = refine(sp, coarse, cfg.object(o.label), tuple(boxes[:j] + boxes[j + 1:]))
+            assert r.refined
+            errs.append(math.hypot(r.x_m - o.position_table_m[0], r.y_m - o.position_table_m[1]))
+    assert len(errs) >= 16
+    assert max(errs) < 0.0015, [round(e * 1e3, 2) for e in errs]
+
+
+def test_a_long_part_short_of_its_tolerance_against_a_neighbour_is_completed_from_its_free_end():
+    from agent.vision.learned.refine import Refined, complete_hidden_end
+
+    seen = Refined(0.10, 0.10, 0.01, 0.0, 0.054, 0.02, 0.0, True)  # 60 mm nominal, 6 mm hidden
+    puck_at_plus_end = Box(2, 0.9, 0.10 + 0.027 + 0.019, 0.10, 0.04, 0.04, 0.0)
+    puck_at_minus_end = Box(2, 0.9, 0.10 - 0.027 - 0.019, 0.10, 0.04, 0.04, 0.0)
+    far = Box(2, 0.9, 0.30, 0.20, 0.04, 0.04, 0.0)
+    done = complete_hidden_end(seen, 0.060, (puck_at_plus_end,))
+    assert done.length_m == pytest.approx(0.060)
+    assert done.x_m == pytest.approx(0.10 + 0.003) and done.y_m == pytest.approx(0.10)  # the minus end stays
+    done = complete_hidden_end(seen, 0.060, (puck_at_minus_end, far))
+    assert done.x_m == pytest.approx(0.10 - 0.003)
+    assert complete_hidden_end(seen, 0.060, (far,)) == seen  # both ends free: as measured
+    assert complete_hidden_end(seen, 0.060, (puck_at_plus_end, puck_at_minus_end)) == seen  # both against parts
+    full = Refined(0.10, 0.10, 0.01, 0.0, 0.059, 0.02, 0.0, True)
+    assert complete_hidden_end(full, 0.060, (puck_at_plus_end,)) == full  # within tolerance: as measured
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

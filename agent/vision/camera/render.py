@@ -447,7 +447,7 @@ def sensor(img: np.ndarray, blur_px: float, noise_std: float, rng: np.random.Gen
         img = img + sensor_noise(img.shape, rng) * np.float32(noise_std)
     img = img + np.float32(0.5)
     np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8)
+    return img.astype(np.uint8, order="C")  # C order like a camera's frame (the ray grid is column-major)
 
 
 def _wrap_pi(a: float) -> float:

@@ -123,9 +123,9 @@ class LearnedDetector:
                      ) -> list[LearnedMeasurement]:
         sp = EdgeSampler(image_bgr, T_camera_workspace, self.K, self.dist)
         found = []
-        for b in boxes:
+        for i, b in enumerate(boxes):
             spec = self.specs[b.class_index]
-            r = refine(sp, b, spec)
+            r = refine(sp, b, spec, tuple(boxes[:i] + boxes[i + 1:]))
             found.append(self._measurement(b, r, spec, sp, T_camera_workspace))
         return found
 

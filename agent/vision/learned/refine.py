@@ -34,8 +34,17 @@ from schemas.config import ObjectSpec
 
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
-END_SPAN_M = 0.025  # how far a rod's centre may move along its axis in the first pass
-ITERATIONS = {"box": 1, "cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
+END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
+EXTENT_STEP_M = 0.001  # spacing of the silhouette samples along a rod's axis
+EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
+EXTENT_SIDE_M = {"rod": 0.00125, "box": 0.00125}  # half window across a long side, around the fitted line
+EXTENT_AGREE_M = 0.0015  # a bar's fit and its extent agree within this (centre; twice this for the length)
+HIDDEN_SHORT = 0.95  # a long part measured shorter than this of its nominal length may have a hidden end
+HIDDEN_MARGIN_M = 0.005  # an end this close to another part's box is against it
+EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey levels; shading, highlights)
+EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
+EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
+ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
 
 @dataclass(frozen=True)
@@ -54,7 +63,8 @@ class EdgeSampler:
     """Samples the camera image at workspace points, and gradient profiles along lines."""
 
     def __init__(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, K: np.ndarray, dist: np.ndarray) -> None:
-        self.img = image_bgr
+        # one copy when the frame is a strided view: cv2.remap would otherwise copy it on every call
+        self.img = np.ascontiguousarray(image_bgr)
         self.T = T_camera_workspace
         self.K, self.dist = K, dist
         T_wc = np.linalg.inv(T_camera_workspace)
@@ -208,66 +218,93 @@ def _strong(strength: np.ndarray) -> np.ndarray:
     return strength > 0.25 * _med(strength)
 
 
-def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               nominal: tuple[float, float], iterations: int = ITERATIONS["box"]) -> Refined | None:
+def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
+                   nominal: tuple[float, float], win_ends: float, win_sides: float
+                   ) -> tuple[float, float, float, float, float, float] | None:
+    """One pass: edge points picked across the four sides around the current rectangle (each pair
+    of opposite sides together, the size within tolerance), then a robust rectangle fit to them.
+    Returns (cx, cy, yaw, length, width, rms) with yaw along `length`'s side, or None."""
     C, Hc = sp.C, sp.C[2]
-    rms = 0.0
-    for it in range(iterations):
-        win = WIN_M[min(it, len(WIN_M) - 1)]
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    v = np.array([-u[1], u[0]])
+    c = np.array([cx, cy])
+    pts, side_l = [], []
+    init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
+    for k, (n, half, tang, half_t, m, nom_half, win) in enumerate(
+            ((u, length / 2, v, width / 2, 6, nominal[0] / 2, win_ends),
+             (v, width / 2, u, length / 2, 12, nominal[1] / 2, win_sides))):
+        a = np.linspace(-0.75, 0.75, m) * half_t
+        Oa = c + n * half + a[:, None] * tang
+        Ob = c - n * half + a[:, None] * tang
+        da = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0)
+        db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
+        s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
+        g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
+                        s, t_m)
+        ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
+        oka, okb = _strong(sa), _strong(sb)
+        if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
+            ma, mb = _med(ea[oka]), _med(eb[okb])
+            init[k] = (ma - mb) / 2, (ma + mb) / 2
+        pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
+        side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
+    P, side = np.concatenate(pts), np.array(side_l)
+    if len(P) < 8 or len(set(side.tolist())) < 3:
+        return None
+    sign = np.where(side % 2 == 0, 1.0, -1.0)[:, None]
+    along = (side < 2)[:, None]
+    J = np.zeros((len(P), 5))
+    J[:, 3] = -(side < 2).astype(float)
+    J[:, 4] = -(side >= 2).astype(float)
+
+    def rj(x):
+        uu = np.array([math.cos(x[2]), math.sin(x[2])])
+        vv = np.array([-uu[1], uu[0]])
+        nn = np.where(along, uu, vv) * sign
+        dn = np.where(along, vv, -uu) * sign
+        d = P - x[:2]
+        r = np.einsum("ij,ij->i", d, nn) - np.where(side < 2, x[3], x[4])
+        J[:, 0:2] = -nn
+        J[:, 2] = np.einsum("ij,ij->i", d, dn)
+        return r, J
+
+    c0 = c + init[0][0] * u + init[1][0] * v
+    x0 = np.array([c0[0], c0[1], yaw, length / 2 + init[0][1], width / 2 + init[1][1]])
+    fit = _gauss_newton(rj, x0, groups=side)
+    if fit is None:
+        return None
+    x, rms = fit
+    out = (float(x[0]), float(x[1]), float(x[2]), 2 * float(x[3]), 2 * float(x[4]), rms)
+    if not (out[3] > 0 and out[4] > 0):
+        return None
+    if out[4] > out[3]:
+        out = (out[0], out[1], out[2] + math.pi / 2, out[4], out[3], rms)
+    return out
+
+
+def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
+               nominal: tuple[float, float]) -> Refined | None:
+    """The rectangle fitted around the network's box; then, for a long box, its extent along the
+    length checked on the long sides (`_extent`): a neighbour touching an end, or an edge inside
+    the top face, can hold an end's picks. Where the extent disagrees, one more pass from it with
+    a narrow window at the ends."""
+    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[0], WIN_M[0])
+    if fit is None:
+        return None
+    cx, cy, yaw, length, width, rms = fit
+    if nominal[0] > 1.5 * nominal[1]:
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
-        c = np.array([cx, cy])
-        pts, side_l = [], []
-        init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
-        for k, (n, half, tang, half_t, m, nom_half) in enumerate(
-                ((u, length / 2, v, width / 2, 6, nominal[0] / 2), (v, width / 2, u, length / 2, 12, nominal[1] / 2))):
-            a = np.linspace(-0.75, 0.75, m) * half_t
-            Oa = c + n * half + a[:, None] * tang
-            Ob = c - n * half + a[:, None] * tang
-            da = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0)
-            db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
-            s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
-            g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
-                            s, t_m)
-            ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
-            oka, okb = _strong(sa), _strong(sb)
-            if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
-                ma, mb = _med(ea[oka]), _med(eb[okb])
-                init[k] = (ma - mb) / 2, (ma + mb) / 2
-            pts += [(Oa + ea[:, None] * n)[oka], (Ob - eb[:, None] * n)[okb]]
-            side_l += [2 * k] * int(oka.sum()) + [2 * k + 1] * int(okb.sum())
-        P, side = np.concatenate(pts), np.array(side_l)
-        if len(P) < 8 or len(set(side.tolist())) < 3:
-            return None
-        sign = np.where(side % 2 == 0, 1.0, -1.0)[:, None]
-        along = (side < 2)[:, None]
-        J = np.zeros((len(P), 5))
-        J[:, 3] = -(side < 2).astype(float)
-        J[:, 4] = -(side >= 2).astype(float)
-
-        def rj(x, P=P, sign=sign, along=along, J=J, side=side):
-            uu = np.array([math.cos(x[2]), math.sin(x[2])])
-            vv = np.array([-uu[1], uu[0]])
-            n = np.where(along, uu, vv) * sign
-            dn = np.where(along, vv, -uu) * sign
-            d = P - x[:2]
-            r = np.einsum("ij,ij->i", d, n) - np.where(side < 2, x[3], x[4])
-            J[:, 0:2] = -n
-            J[:, 2] = np.einsum("ij,ij->i", d, dn)
-            return r, J
-
-        c0 = c + init[0][0] * u + init[1][0] * v
-        x0 = np.array([c0[0], c0[1], yaw, length / 2 + init[0][1], width / 2 + init[1][1]])
-        fit = _gauss_newton(rj, x0, groups=side)
-        if fit is None:
-            return None
-        x, rms = fit
-        cx, cy, yaw, length, width = x[0], x[1], x[2], 2 * x[3], 2 * x[4]
-        if not (length > 0 and width > 0):
-            return None
-    if width > length:
-        length, width, yaw = width, length, yaw + math.pi / 2
-    return Refined(float(cx), float(cy), t_m, wrap_half(yaw), float(length), float(width), rms, True)
+        ext = _extent(sp, np.array([cx, cy]), u, v, width / 2, -width / 2, t_m, nominal[0], EXTENT_SIDE_M["box"],
+                      colour_tol=EXTENT_COLOUR_TOL)
+        if ext is not None:
+            shift, ext_len = 0.5 * (ext[0] + ext[1]), ext[0] - ext[1]
+            if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
+                again = _fit_rectangle(sp, cx + shift * u[0], cy + shift * u[1], yaw, ext_len, width, t_m, nominal,
+                                       EXTENT_WIN_M, WIN_M[1])
+                if again is not None:
+                    cx, cy, yaw, length, width, rms = again
+    return Refined(cx, cy, t_m, wrap_half(yaw), length, width, rms, True)
 
 
 # ----------------------------------------------------------------------------- puck
@@ -348,10 +385,56 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
 
 
+def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
+            nominal_L: float, window_m: float, colour_tol: float | None = None) -> tuple[float, float] | None:
+    """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
+    show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
+    boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
+    long sides run its whole length. The stretch of length within tolerance that holds the most
+    side evidence above the table's level is the part (the network's length and centre are its
+    least certain outputs). `colour_tol` (a part of one colour): the middle line must also keep
+    the colour of the part's middle within this (grey levels, any channel), so the part's cast
+    shadow, whose edges run along the sides too, is not taken for more of it. None when the sides
+    do not stand out from the table."""
+    reach = 0.53 * nominal_L + END_SPAN_M
+    a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
+    n = len(a)
+    base = c + a[:, None] * u
+    s = np.arange(-window_m - 2 * DS_M, window_m + 2 * DS_M + DS_M / 2, DS_M)
+    g = sp.gradient(np.concatenate([base + off_hi * v, base + off_lo * v]),
+                    np.concatenate([np.repeat(v[None], n, 0), np.repeat(-v[None], n, 0)]), s, z_m)
+    peak = g[:, 2:-2].max(axis=1)
+    S = np.minimum(peak[:n], peak[n:])  # both sides: a neighbour's edge beside one side does not count
+    inside = S[np.abs(a) <= 0.25 * nominal_L]
+    level_in = _med(inside) if len(inside) else 0.0
+    level_out = float(np.percentile(S, 15))
+    if level_in <= level_out:
+        return None
+    tau = level_out + EXTENT_LEVEL * (level_in - level_out)
+    covered = S > tau
+    if colour_tol is not None:
+        col = sp.colours(base, z_m)
+        ref = np.median(col[np.abs(a) <= 0.25 * nominal_L], axis=0)
+        covered &= np.abs(col - ref).max(axis=1) <= colour_tol
+    Q = np.concatenate([[0.0], np.cumsum(np.where(covered, 1.0, -1.0))])  # +1 per covered sample, -1 per bare
+    lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
+    hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
+    best, arg = -np.inf, None
+    for k in range(max(lo_k, 1), min(hi_k, n - 1) + 1):  # stretches of k samples
+        tot = Q[k:] - Q[:-k]
+        i = int(np.argmax(tot))
+        if tot[i] > best:
+            best, arg = float(tot[i]), (i, i + k - 1)
+    if arg is None or (arg[1] - arg[0] + 1 + best) / 2 < EXTENT_COVERED * (arg[1] - arg[0] + 1):
+        return None  # the sides do not run along the stretch: the lines are off the part (a wrong yaw)
+    return float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2
+
+
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
                nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
+    ext = None
     for it in range(iterations):
         win = WIN_M[min(it, len(WIN_M) - 1)]
         s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
@@ -401,6 +484,12 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         v = np.array([-u[1], u[0]])
         lat_C = float((C[:2] - c) @ v)
         ax_C = float((C[:2] - c) @ u)
+        if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
+            s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
+            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"])
+            if ext is not None:
+                c = c + 0.5 * (ext[0] + ext[1]) * u
+                ax_C = float((C[:2] - c) @ u)
         # --- the ends, along the axis on the plane z = r
         k_top = (Hc - r) / (Hc - 2 * r)
         k_bot = (Hc - r) / Hc
@@ -409,7 +498,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # both ends together: the length within its tolerance, the centre anywhere within the span
         # (the network's length is its least certain output); each end's evidence at distance a
         # from the current centre: its disc's top (camera's foot inside the end), or top and bottom
-        span = END_SPAN_M if it == 0 else WIN_M[-1]
+        span = (EXTENT_WIN_M if ext is not None else END_SPAN_M) if it == 0 else WIN_M[-1]
         de = DS_M / 2
         a_grid = np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + de / 2, de)
         se = np.arange(0.0, float(a_grid[-1]) * k_top + 0.006, DS_M)
@@ -445,30 +534,64 @@ def seen_height_m(spec: ObjectSpec) -> float:
     return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
 
 
-def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec) -> Refined:
-    """The part measured on the image; the network's box (parallax removed) if the edges fail."""
+def _blocked(p: np.ndarray, others: tuple[Box, ...], margin_m: float) -> bool:
+    """Does a point of the workspace plane lie on (or within `margin_m` of) another part's box?"""
+    for o in others:
+        d = p - np.array([o.x_m, o.y_m])
+        uo = np.array([math.cos(o.yaw_rad), math.sin(o.yaw_rad)])
+        if abs(float(d @ uo)) <= o.length_m / 2 + margin_m and abs(float(d[0] * -uo[1] + d[1] * uo[0])) <= o.width_m / 2 + margin_m:
+            return True
+    return False
+
+
+def complete_hidden_end(out: Refined, nominal_length_m: float, others: tuple[Box, ...]) -> Refined:
+    """A long part measured shorter than its tolerance, with one end against another part: that
+    end is hidden (a taller neighbour stands between it and the camera, or the neighbour's edge
+    took it). The free end is measured; the part is its nominal length from there."""
+    if out.length_m >= HIDDEN_SHORT * nominal_length_m or not others:
+        return out
+    u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
+    c = np.array([out.x_m, out.y_m])
+    ends = (c + u * out.length_m / 2, c - u * out.length_m / 2)
+    blocked = [_blocked(e, others, HIDDEN_MARGIN_M) for e in ends]
+    if blocked[0] == blocked[1]:
+        return out
+    free, sign = (ends[1], 1.0) if blocked[0] else (ends[0], -1.0)  # from the free end towards the hidden one
+    c = free + sign * u * nominal_length_m / 2
+    return Refined(float(c[0]), float(c[1]), out.z_m, out.yaw_rad, nominal_length_m, out.width_m, out.edge_rms_m,
+                   out.refined)
+
+
+def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] = ()) -> Refined:
+    """The part measured on the image; the network's box (parallax removed) if the edges fail.
+    `others`: the frame's other boxes (a long part's end hidden by one is completed)."""
     C, Hc = sp.C, sp.C[2]
     h = seen_height_m(spec)
     k = (Hc - h) / Hc  # the rectified plane z = 0 -> the plane z = h, along rays from C
     cx, cy = C[0] + (box.x_m - C[0]) * k, C[1] + (box.y_m - C[1]) * k
     length, width = box.length_m * k, box.width_m * k
     shape = spec.resolved_shape
+    nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
+    nominal_long = nominal[0] > 1.5 * nominal[1]  # a long box: its extent is searched like a rod's
     out = None
     if shape == "rod":
         out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
-        nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
         out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)
     ok = out is not None and all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad))
     if ok:  # the fit stayed on the network's part: across it within its half width, along it within the search
         d = np.array([out.x_m - cx, out.y_m - cy])
         u = np.array([math.cos(box.yaw_rad), math.sin(box.yaw_rad)])
         along, across = abs(float(d @ u)), abs(float(d[0] * -u[1] + d[1] * u[0]))
-        reach = END_SPAN_M if shape == "rod" else WIN_M[0]
+        reach = END_SPAN_M if shape == "rod" or (shape != "cylinder" and nominal_long) else WIN_M[0]
         ok = across <= 0.5 * max(width, 0.005) + 0.006 and along <= reach + 0.006
     if not ok:
         top = spec.thickness_m
         return Refined(float(cx), float(cy), top, box.yaw_rad, float(length), float(width), math.nan, False)
+    if shape == "rod":
+        return complete_hidden_end(out, spec.width_m, others)
+    if shape != "cylinder" and nominal_long:
+        return complete_hidden_end(out, nominal[0], others)
     return out
