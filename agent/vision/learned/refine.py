@@ -404,14 +404,14 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     g = sp.gradient(np.concatenate([base + off_hi * v, base + off_lo * v]),
                     np.concatenate([np.repeat(v[None], n, 0), np.repeat(-v[None], n, 0)]), s, z_m)
     peak = g[:, 2:-2].max(axis=1)
-    S = np.minimum(peak[:n], peak[n:])  # both sides: a neighbour's edge beside one side does not count
-    inside = S[np.abs(a) <= 0.25 * nominal_L]
+    ev = np.minimum(peak[:n], peak[n:])  # both sides: a neighbour's edge beside one side does not count
+    inside = ev[np.abs(a) <= 0.25 * nominal_L]
     level_in = _med(inside) if len(inside) else 0.0
-    level_out = float(np.percentile(S, 15))
+    level_out = float(np.percentile(ev, 15))
     if level_in <= level_out:
         return None
     tau = level_out + EXTENT_LEVEL * (level_in - level_out)
-    covered = S > tau
+    covered = ev > tau
     if colour_tol is not None:
         col = sp.colours(base, z_m)
         ref = np.median(col[np.abs(a) <= 0.25 * nominal_L], axis=0)
