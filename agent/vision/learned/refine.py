@@ -43,6 +43,8 @@ HIDDEN_SHORT = 0.95  # a long part measured shorter than this of its nominal len
 HIDDEN_MARGIN_M = 0.005  # an end this close to another part's box is against it
 EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey levels; shading, highlights)
 EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
+INSIDE_BACK_M = 0.001  # a bar's top edge has the bar's colour this far inside it
+INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
@@ -70,6 +72,13 @@ class EdgeSampler:
         T_wc = np.linalg.inv(T_camera_workspace)
         self.C = T_wc[:3, 3]
 
+    def part_colour(self, c: np.ndarray, u: np.ndarray, v: np.ndarray, half_l: float, half_w: float, z_m: float
+                    ) -> np.ndarray:
+        """The median colour of a part's top over its middle (a 5 x 3 grid over half its size)."""
+        a, b = np.meshgrid(np.linspace(-0.5, 0.5, 5) * half_l, np.linspace(-0.5, 0.5, 3) * half_w)
+        pts = c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+        return np.median(self.colours(pts, z_m), axis=0)
+
     def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
         """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
         shape = xy.shape[:-1]
@@ -78,11 +87,26 @@ class EdgeSampler:
         out = cv2.remap(self.img, uv[None, :, 0], uv[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out.reshape(*shape, 3).astype(np.float32)
 
-    def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float) -> np.ndarray:
-        """Colour gradient magnitude along lines origin + s·dir: (n_lines, len(s)) per metre of s."""
+    def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float,
+                 inside_bgr: np.ndarray | None = None) -> np.ndarray:
+        """Colour gradient magnitude along lines origin + s·dir: (n_lines, len(s)) per metre of s.
+        `inside_bgr` (a part of one colour, lines pointing out of it): where the colour 1 mm before
+        a sample (inwards) is not the part's, its evidence is cut to a fifth — a neighbour's edge
+        just outside the part has the table or the neighbour on its inner side."""
         dirs = np.broadcast_to(dirs, origins.shape)
         pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
         v = self.colours(pts, z_m)
+        if inside_bgr is not None:
+            g = self._magnitude(v, s)
+            back = int(round(INSIDE_BACK_M / (s[1] - s[0])))
+            if 0 < back < len(s):
+                off = np.abs(v[:, :-back] - inside_bgr).max(axis=2) > INSIDE_COLOUR_TOL
+                g[:, back:] *= np.where(off, 0.2, 1.0).astype(np.float32)
+            return g
+        return self._magnitude(v, s)
+
+    @staticmethod
+    def _magnitude(v: np.ndarray, s: np.ndarray) -> np.ndarray:
         # derivative of a [1, 2, 1]-smoothed profile: [1, 2, 0, -2, -1] / 4 over 2 samples (per metre)
         d = (v[:, 4:] + 2 * v[:, 3:-1] - 2 * v[:, 1:-3] - v[:, :-4]) / (8 * (s[1] - s[0]))
         g = np.zeros(v.shape[:2], np.float32)
@@ -228,6 +252,7 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
     c = np.array([cx, cy])
+    top_bgr = sp.part_colour(c, u, v, length / 2, width / 2, t_m)
     pts, side_l = [], []
     init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
     for k, (n, half, tang, half_t, m, nom_half, win) in enumerate(
@@ -240,7 +265,7 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
         db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
         s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
         g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
-                        s, t_m)
+                        s, t_m, inside_bgr=top_bgr)
         ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
         oka, okb = _strong(sa), _strong(sb)
         if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
