@@ -74,8 +74,9 @@ class EdgeSampler:
 
     def part_colour(self, c: np.ndarray, u: np.ndarray, v: np.ndarray, half_l: float, half_w: float, z_m: float
                     ) -> np.ndarray:
-        """The median colour of a part's top over its middle (a 5 x 3 grid over half its size)."""
-        a, b = np.meshgrid(np.linspace(-0.5, 0.5, 5) * half_l, np.linspace(-0.5, 0.5, 3) * half_w)
+        """The median colour of a part's top around its centre (a 5 x 3 grid over a fifth of its
+        length and two fifths of its width: on the part even when the centre is well off)."""
+        a, b = np.meshgrid(np.linspace(-0.2, 0.2, 5) * half_l, np.linspace(-0.4, 0.4, 3) * half_w)
         pts = c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
         return np.median(self.colours(pts, z_m), axis=0)
 
@@ -243,16 +244,18 @@ def _strong(strength: np.ndarray) -> np.ndarray:
 
 
 def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-                   nominal: tuple[float, float], win_ends: float, win_sides: float
+                   nominal: tuple[float, float], win_ends: float, win_sides: float, by_colour: bool = False
                    ) -> tuple[float, float, float, float, float, float] | None:
     """One pass: edge points picked across the four sides around the current rectangle (each pair
     of opposite sides together, the size within tolerance), then a robust rectangle fit to them.
-    Returns (cx, cy, yaw, length, width, rms) with yaw along `length`'s side, or None."""
+    `by_colour`: a top edge must have the part's colour inside it (`EdgeSampler.gradient`), for a
+    pass that starts on the part. Returns (cx, cy, yaw, length, width, rms) with yaw along
+    `length`'s side, or None."""
     C, Hc = sp.C, sp.C[2]
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
     c = np.array([cx, cy])
-    top_bgr = sp.part_colour(c, u, v, length / 2, width / 2, t_m)
+    top_bgr = sp.part_colour(c, u, v, length / 2, width / 2, t_m) if by_colour else None
     pts, side_l = [], []
     init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
     for k, (n, half, tang, half_t, m, nom_half, win) in enumerate(
@@ -309,10 +312,10 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
                nominal: tuple[float, float]) -> Refined | None:
-    """The rectangle fitted around the network's box; then, for a long box, its extent along the
-    length checked on the long sides (`_extent`): a neighbour touching an end, or an edge inside
-    the top face, can hold an end's picks. Where the extent disagrees, one more pass from it with
-    a narrow window at the ends."""
+    """The rectangle fitted around the network's box; for a long box, its extent along the length
+    then checked on the long sides (`_extent`: a neighbour touching an end, or an edge inside the
+    top face, can hold an end's picks) and a last pass, from the extent where it disagrees, with
+    narrow windows and the top's colour inside each edge (a touching neighbour's parallel edge)."""
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[0], WIN_M[0])
     if fit is None:
         return None
@@ -322,13 +325,14 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         v = np.array([-u[1], u[0]])
         ext = _extent(sp, np.array([cx, cy]), u, v, width / 2, -width / 2, t_m, nominal[0], EXTENT_SIDE_M["box"],
                       colour_tol=EXTENT_COLOUR_TOL)
+        end_win = WIN_M[1]
         if ext is not None:
             shift, ext_len = 0.5 * (ext[0] + ext[1]), ext[0] - ext[1]
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
-                again = _fit_rectangle(sp, cx + shift * u[0], cy + shift * u[1], yaw, ext_len, width, t_m, nominal,
-                                       EXTENT_WIN_M, WIN_M[1])
-                if again is not None:
-                    cx, cy, yaw, length, width, rms = again
+                cx, cy, length, end_win = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M
+        again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
+        if again is not None:
+            cx, cy, yaw, length, width, rms = again
     return Refined(cx, cy, t_m, wrap_half(yaw), length, width, rms, True)
 
 
