@@ -3,8 +3,10 @@
 One thread (OpenCV and onnxruntime), 1280x720 frames of the scene family (`agent.vision.camera.scene`):
 a few scenes in turn, each a stream of frames that differ by sensor noise (a fixed camera). Per
 frame: the whole `Pipeline.process` (markers, rectification, inference, decoding and NMS,
-refinement, pose, filter) with every stage on every frame (`track=False`) and tracked (a frame
-whose rectified workspace did not change reuses the last measurements), then each stage on its own; the seed's bare HSV pipeline on the same
+refinement, pose, filter) three ways: the markers tracked and everything after them on every
+frame (the issue's figure), every stage on every frame (`track=False`: a full marker search too),
+and tracked (a frame whose rectified workspace did not change reuses the last measurements); then
+each stage on its own; the seed's bare HSV pipeline on the same
 frames is the baseline measured in the same run.
 """
 
@@ -99,6 +101,19 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
             ours_fresh(img)
         fresh.reset()
         fresh_t = timed(ours_fresh)
+        # the issue's figure: markers tracked (a fixed camera), everything after them on every frame
+        measuring = Pipeline(cfg)
+        measuring.learned.track = False
+        seq3 = [0]
+
+        def ours_measuring(img):
+            seq3[0] += 1
+            measuring.process(Frame(image_bgr=img, seq=seq3[0], stamp_ns=seq3[0], source="bench"))
+
+        for img in stream[:5]:
+            ours_measuring(img)
+        measuring.reset()
+        measuring_t = timed(ours_measuring)
         n_det = len(pipe.process(Frame(image_bgr=stream[-1], seq=10**6, stamp_ns=10**6, source="bench")).detections)
         # the stages, one by one, on the same frames
         st: dict[str, list[float]] = {k: [] for k in ("markers", "rectification", "inference", "decoding + NMS",
@@ -124,14 +139,16 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
               f"{scenes} scenes, fixed camera, ~{n_det} parts in the last frame); ratio = / seed p50:")
         print(f"{'case':52s} {'p50 ms':>9s} {'p99 ms':>8s} {'frames/s':>9s} {'ratio':>8s}")
         _row("seed pipeline (bare HSV), same frames", seed_t)
+        _row("pickcell learned, markers tracked, measured every frame", measuring_t, seed_t)
         _row("pickcell learned pipeline, every stage every frame", fresh_t, seed_t)
         _row("pickcell learned pipeline, tracked (Pipeline.process)", ours_t, seed_t)
         print(f"{'':4s}(tracked: {det.reused} of {len(stream)} frames unchanged, measurements reused)")
         for k, v in st.items():
             if v:
                 _row(f"  stage: {k}", v)
-        a, f = np.array(ours_t) * 1e3, np.array(fresh_t) * 1e3
-        return {"p50_ms": percentile(f, 50), "p99_ms": percentile(f, 99),
+        a, f, m = np.array(ours_t) * 1e3, np.array(fresh_t) * 1e3, np.array(measuring_t) * 1e3
+        return {"p50_ms": percentile(m, 50), "p99_ms": percentile(m, 99),
+                "full_search_p50_ms": percentile(f, 50), "full_search_p99_ms": percentile(f, 99),
                 "tracked_p50_ms": percentile(a, 50), "tracked_p99_ms": percentile(a, 99)}
     finally:
         cv2.setNumThreads(threads)
