@@ -71,6 +71,31 @@ class EdgeSampler:
         self.K, self.dist = K, dist
         T_wc = np.linalg.inv(T_camera_workspace)
         self.C = T_wc[:3, 3]
+        d = np.zeros(5) if dist is None else np.asarray(dist, float).ravel()
+        self._dist5 = tuple(float(x) for x in np.pad(d, (0, 5 - d.size))) if d.size <= 5 else None
+        self._R2 = np.ascontiguousarray(T_camera_workspace[:3, :2].T)  # (2, 3): workspace x, y -> camera
+        self._R3, self._t = T_camera_workspace[:3, 2].copy(), T_camera_workspace[:3, 3].copy()
+
+    def _pixels(self, xy: np.ndarray, z_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Points (n, 2) of the plane z = z_m -> distorted pixel columns and rows (float32 each):
+        `project_workspace` for a plane, with the lens model's constants taken once per frame."""
+        if self._dist5 is None:
+            pts = np.concatenate([xy, np.full((len(xy), 1), z_m)], axis=1)
+            uv = project_workspace(pts, self.T, self.K, self.dist)
+            return uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32)
+        p = xy @ self._R2 + (self._R3 * z_m + self._t)
+        z = np.maximum(p[:, 2], 1e-9)
+        x, y = p[:, 0] / z, p[:, 1] / z
+        k1, k2, p1, p2, k3 = self._dist5
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xy2 = 2 * x * y
+        xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
+        K = self.K
+        u = (K[0, 0] * xd + K[0, 1] * yd + K[0, 2]).astype(np.float32)
+        v = (K[1, 1] * yd + K[1, 2]).astype(np.float32)
+        return u, v
 
     def part_colour(self, c: np.ndarray, u: np.ndarray, v: np.ndarray, half_l: float, half_w: float, z_m: float
                     ) -> np.ndarray:
@@ -83,9 +108,8 @@ class EdgeSampler:
     def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
         """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
         shape = xy.shape[:-1]
-        pts = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), z_m)], axis=1)
-        uv = project_workspace(pts, self.T, self.K, self.dist).astype(np.float32)
-        out = cv2.remap(self.img, uv[None, :, 0], uv[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        u, v = self._pixels(xy.reshape(-1, 2), z_m)
+        out = cv2.remap(self.img, u[None, :], v[None, :], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out.reshape(*shape, 3).astype(np.float32)
 
     def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float,
