@@ -33,7 +33,7 @@ from agent.vision.learned.rectify import project_workspace
 from schemas.config import ObjectSpec
 
 DS_M = 0.00025  # sample spacing along a line
-WIN_M = (0.009, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
+WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
 EXTENT_STEP_M = 0.001  # spacing of the silhouette samples along a rod's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
@@ -45,6 +45,7 @@ EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey level
 EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
 INSIDE_BACK_M = 0.001  # a bar's top edge has the bar's colour this far inside it
 INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
+NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-checked last pass
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
@@ -161,15 +162,33 @@ def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.where((f >= 0) & (f <= len(s) - 1), v, 0.0)
 
 
+def _on_grid(g: np.ndarray, s: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """`_interp_rows(g, s, e)` for one offset grid `e` of every line, when e falls on the samples
+    and the midpoints between them (the pair search's grid): slices of g upsampled by two."""
+    ds = s[1] - s[0]
+    f2 = 2.0 * (e[0] - s[0]) / ds
+    k0 = int(round(f2))
+    step = 2.0 * (e[1] - e[0]) / ds if len(e) > 1 else 1.0
+    if abs(f2 - k0) > 1e-6 or abs(step - 1.0) > 1e-6:
+        return _interp_rows(g, s, np.broadcast_to(e[None, :], (g.shape[0], len(e))))
+    n, m = g.shape
+    up = np.zeros((n, 2 * m - 1), np.float64)
+    up[:, 0::2] = g
+    up[:, 1::2] = 0.5 * (g[:, :-1] + g[:, 1:])
+    out = np.zeros((n, len(e)))
+    lo, hi = max(0, -k0), min(len(e), 2 * m - 1 - k0)
+    if hi > lo:
+        out[:, lo:hi] = up[:, k0 + lo:k0 + hi]
+    return out
+
+
 def _scores(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """Per line, the evidence for the top edge at each offset of `e`: G(e), plus G(e + δ) where a
     wall shows (δ > 0): (n_lines, len(e))."""
-    n = g.shape[0]
-    ee = np.broadcast_to(e[None, :], (n, len(e)))
-    score = _interp_rows(g, s, ee)
+    score = _on_grid(g, s, e)
     wall = delta > DS_M
     if np.any(wall):
-        score[wall] += _interp_rows(g[wall], s, ee[wall] + delta[wall, None])
+        score[wall] += _interp_rows(g[wall], s, e[None, :] + delta[wall, None])
     return score
 
 
@@ -222,19 +241,42 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     return ea, eb, Sa.max(axis=1), Sb.max(axis=1)
 
 
-def _robust(res: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+def _group_layout(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For `_robust`: where each group's middle lies once its values are sorted group by group
+    (the lower and upper middle positions, and each sorted position's group number)."""
+    gs = np.sort(groups)
+    n = len(gs)
+    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    counts = np.diff(np.r_[starts, n])
+    return starts + (counts - 1) // 2, starts + counts // 2, np.repeat(np.arange(len(starts)), counts)
+
+
+def _robust(res: np.ndarray, groups: np.ndarray | None = None,
+            layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Tukey weights from residuals, per group (a side of a rectangle): each group's residuals about
-    its own median, scaled by their median absolute deviation (at least 0.1 mm)."""
-    if groups is None:
-        groups = np.zeros(len(res), np.intp)
-    w = np.zeros(len(res))
-    for g in np.unique(groups):
-        sel = groups == g
-        r = res[sel] - _med(res[sel])
-        sc = max(1.4826 * _med(np.abs(r)), 1e-4)
-        q = r / (4.0 * sc)
-        w[sel] = np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
-    return w
+    its own median, scaled by their median absolute deviation (at least 0.1 mm). Vectorized over
+    the groups: the values sorted group by group (lexsort), each median read at its group's middle
+    (`layout`: `_group_layout(groups)`, computed once for a fit's fixed groups)."""
+    n = len(res)
+    if n == 0:
+        return np.zeros(0)
+    if groups is None:  # one group
+        r = res - _med(res)
+        q = r / (4.0 * max(1.4826 * _med(np.abs(r)), 1e-4))
+        return np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
+    lo, hi, of_sorted = layout if layout is not None else _group_layout(groups)
+    order = np.lexsort((res, groups))
+    xs = res[order]
+    centre = np.empty(n)
+    centre[order] = (0.5 * (xs[lo] + xs[hi]))[of_sorted]
+    r = res - centre
+    a = np.abs(r)
+    order2 = np.lexsort((a, groups))
+    as_ = a[order2]
+    scale = np.empty(n)
+    scale[order2] = np.maximum(1.4826 * 0.5 * (as_[lo] + as_[hi]), 1e-4)[of_sorted]
+    q = r / (4.0 * scale)
+    return np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
 
 
 # ----------------------------------------------------------------------------- bar
@@ -244,9 +286,12 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.n
                   ) -> tuple[np.ndarray, float] | None:
     """Robust (Tukey-weighted per group) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
     r = w = None
+    if groups is None:
+        groups = np.zeros(len(residual_jac(x)[0]), np.intp)
+    layout = _group_layout(groups)
     for _ in range(iterations):
         r, J = residual_jac(x)
-        w = _robust(r, groups)
+        w = _robust(r, groups, layout)
         Jw = J * w[:, None]
         A = Jw.T @ J
         if w.sum() < J.shape[1] + 2:
@@ -259,7 +304,7 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.n
         if np.abs(dx).max() < 1e-7:
             break
     r, _ = residual_jac(x)
-    w = _robust(r, groups)
+    w = _robust(r, groups, layout)
     return x, float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1.0)))
 
 
@@ -335,11 +380,12 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
 
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               nominal: tuple[float, float]) -> Refined | None:
+               nominal: tuple[float, float], others: tuple[Box, ...] = ()) -> Refined | None:
     """The rectangle fitted around the network's box; for a long box, its extent along the length
     then checked on the long sides (`_extent`: a neighbour touching an end, or an edge inside the
-    top face, can hold an end's picks) and a last pass, from the extent where it disagrees, with
-    narrow windows and the top's colour inside each edge (a touching neighbour's parallel edge)."""
+    top face, can hold an end's picks) and, where the extent disagrees or another part's box is
+    near (`others`), a last pass from the extent with narrow windows and the top's colour inside
+    each edge (a touching neighbour's parallel edge)."""
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[0], WIN_M[0])
     if fit is None:
         return None
@@ -350,13 +396,15 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         ext = _extent(sp, np.array([cx, cy]), u, v, width / 2, -width / 2, t_m, nominal[0], EXTENT_SIDE_M["box"],
                       colour_tol=EXTENT_COLOUR_TOL)
         end_win = WIN_M[1]
+        moved = False
         if ext is not None:
             shift, ext_len = 0.5 * (ext[0] + ext[1]), ext[0] - ext[1]
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
-                cx, cy, length, end_win = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M
-        again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
-        if again is not None:
-            cx, cy, yaw, length, width, rms = again
+                cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
+        if moved or _near(np.array([cx, cy]), u, length / 2, width / 2, others, NEAR_M):
+            again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
+            if again is not None:
+                cx, cy, yaw, length, width, rms = again
     return Refined(cx, cy, t_m, wrap_half(yaw), length, width, rms, True)
 
 
@@ -420,6 +468,15 @@ def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]
     return (-a * r * r - q) / A, (-a * r * r + q) / A
 
 
+def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted least squares y = p0 + p1·x (the 2 x 2 normal equations; p1 = 0 when x has no spread)."""
+    sw = max(float(w.sum()), 1e-12)
+    mx, my = float(w @ x) / sw, float(w @ y) / sw
+    sxx = float(w @ ((x - mx) ** 2))
+    p1 = float(w @ ((x - mx) * (y - my))) / sxx if sxx > 1e-18 else 0.0
+    return np.array([my - p1 * mx, p1])
+
+
 def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Least-median-of-squares start for a robust line fit y = p0 + p1·x: the line through two
     points with the smallest median residual; weights 1 for points near it, else 0."""
@@ -460,7 +517,8 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     ev = np.minimum(peak[:n], peak[n:])  # both sides: a neighbour's edge beside one side does not count
     inside = ev[np.abs(a) <= 0.25 * nominal_L]
     level_in = _med(inside) if len(inside) else 0.0
-    level_out = float(np.percentile(ev, 15))
+    k15 = int(0.15 * (len(ev) - 1))
+    level_out = float(np.partition(ev, k15)[k15])  # the 15th percentile (the table beside the part)
     if level_in <= level_out:
         return None
     tau = level_out + EXTENT_LEVEL * (level_in - level_out)
@@ -522,7 +580,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         A = np.column_stack([np.ones(ok.sum()), a[ok]])
         wts = _lmeds_line_weights(a[ok], mid)
         for _it in range(4):
-            coef = np.linalg.lstsq(A * wts[:, None], mid * wts, rcond=None)[0]
+            coef = _weighted_line(a[ok], mid, wts * wts)  # lstsq of the rows scaled by the weights
             wts = _robust(mid - A @ coef)
         rms = float(np.sqrt(np.sum(wts * (mid - A @ coef) ** 2) / max(wts.sum(), 1)))
         width_seen = _med(wid[wts > 0]) if np.any(wts > 0) else _med(wid)
@@ -587,6 +645,29 @@ def seen_height_m(spec: ObjectSpec) -> float:
     return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
 
 
+def _corners(c: np.ndarray, u: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
+    """A rectangle's four corners and its centre (5, 2)."""
+    v = np.array([-u[1], u[0]])
+    return np.array([c + sx * half_l * u + sy * half_w * v for sx in (-1, 1) for sy in (-1, 1)] + [c])
+
+
+def _inside(pts: np.ndarray, c: np.ndarray, u: np.ndarray, half_l: float, half_w: float, margin_m: float) -> bool:
+    d = pts - c
+    return bool(np.any((np.abs(d @ u) <= half_l + margin_m) & (np.abs(d[:, 0] * -u[1] + d[:, 1] * u[0]) <= half_w + margin_m)))
+
+
+def _near(c: np.ndarray, u: np.ndarray, half_l: float, half_w: float, others: tuple[Box, ...], margin_m: float) -> bool:
+    """Does another part's box come within about `margin_m` of this rectangle? (Either one's
+    corners or centre inside the other grown by the margin: conservative for boxes of these sizes.)"""
+    mine = _corners(c, u, half_l, half_w)
+    for o in others:
+        co, uo = np.array([o.x_m, o.y_m]), np.array([math.cos(o.yaw_rad), math.sin(o.yaw_rad)])
+        if _inside(mine, co, uo, o.length_m / 2, o.width_m / 2, margin_m) or \
+                _inside(_corners(co, uo, o.length_m / 2, o.width_m / 2), c, u, half_l, half_w, margin_m):
+            return True
+    return False
+
+
 def _blocked(p: np.ndarray, others: tuple[Box, ...], margin_m: float) -> bool:
     """Does a point of the workspace plane lie on (or within `margin_m` of) another part's box?"""
     for o in others:
@@ -632,7 +713,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
-        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal)
+        out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal, others)
     ok = out is not None and all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad))
     if ok:  # the fit stayed on the network's part: across it within its half width, along it within the search
         d = np.array([out.x_m - cx, out.y_m - cy])
