@@ -149,7 +149,12 @@ def test_vision_detections_query_and_liveliness_reach_the_robot(cell_router, cer
         publish_until_received(vision, keys.detections_key(CELL), frame, frames, "seq", "detections at the robot")
 
         vision.queryable(keys.latest_key(CELL), lambda params, payload: frame(42))
-        assert [f.seq for f in robot.query(keys.latest_key(CELL), DetectionFrame, timeout_s=3.0)] == [42]
+        # the queryable's declaration reaches the router asynchronously: ask until it answers
+        answers: list[list[int]] = []
+        wait_for(lambda: answers.append([f.seq for f in robot.query(keys.latest_key(CELL), DetectionFrame,
+                                                                    timeout_s=1.0)]) or answers[-1], 10,
+                 what="the vision agent's latest-detections queryable")
+        assert answers[-1] == [42]
 
         token_key = keys.alive_key(CELL, "vision", "cam-1")
         token = vision.liveliness_token(token_key)  # keep the handle: a dropped token is undeclared
