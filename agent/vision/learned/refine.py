@@ -46,6 +46,8 @@ EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the s
 INSIDE_BACK_M = 0.001  # a bar's top edge has the bar's colour this far inside it
 INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
 NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-checked last pass
+ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
+ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
@@ -542,12 +544,13 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
-               nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"]) -> Refined | None:
+               nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"],
+               windows: tuple[float, ...] = WIN_M) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
     for it in range(iterations):
-        win = WIN_M[min(it, len(WIN_M) - 1)]
+        win = windows[min(it, len(windows) - 1)]
         s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
         r = diameter / 2
         u = np.array([math.cos(yaw), math.sin(yaw)])
@@ -640,6 +643,11 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
 # ----------------------------------------------------------------------------- dispatch
 
 
+def _across(out: Refined, cx: float, cy: float, yaw: float) -> float:
+    """How far a refined centre lies across the line through (cx, cy) along yaw."""
+    return abs(-(out.x_m - cx) * math.sin(yaw) + (out.y_m - cy) * math.cos(yaw))
+
+
 def seen_height_m(spec: ObjectSpec) -> float:
     """The height whose parallax the rectified image shows: the top face; a rod's axis."""
     return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
@@ -710,6 +718,12 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     out = None
     if shape == "rod":
         out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m)
+        if out is not None and _across(out, cx, cy, box.yaw_rad) > ROD_ACROSS_MAX_M:
+            # the silhouettes moved further off the network's axis than its error: a cast shadow or
+            # a neighbour lying alongside took a side; measured again close to the network's axis
+            again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
+                               windows=ROD_NARROW_WIN_M)
+            out = again if again is not None else out
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
