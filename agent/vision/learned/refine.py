@@ -253,6 +253,16 @@ def _group_layout(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return starts + (counts - 1) // 2, starts + counts // 2, np.repeat(np.arange(len(starts)), counts)
 
 
+def _pair_samples(win: float, h_lo: float, h_hi: float, margin: float) -> np.ndarray:
+    """The offsets sampled across an edge for `_pick_pairs` (window `win`, size change in
+    [h_lo, h_hi]): its offsets and 3 samples more each side, on the grid of
+    arange(-win - margin, ..., DS_M) (`margin` a multiple of DS_M), so the picks are the same."""
+    de = DS_M / 2
+    reach = (int(round(win / de)) + max(abs(int(math.floor(h_lo / de))), abs(int(math.ceil(h_hi / de)))) + 1) * de
+    k = min(int(round(margin / DS_M)), int(math.ceil((reach - win) / DS_M)) + 3)
+    return np.arange(-win - k * DS_M, win + k * DS_M + DS_M / 2, DS_M)
+
+
 def _robust(res: np.ndarray, groups: np.ndarray | None = None,
             layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Tukey weights from residuals, per group (a side of a rectangle): each group's residuals about
@@ -551,7 +561,6 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     ext = None
     for it in range(iterations):
         win = windows[min(it, len(windows) - 1)]
-        s = np.arange(-win - 0.006, win + 0.006 + DS_M / 2, DS_M)
         r = diameter / 2
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
@@ -564,14 +573,14 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         m = 16
         a = np.linspace(-0.8, 0.8, m) * length / 2
         base = c + a[:, None] * u
-        g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
-                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r)
         half_now = (s_hi - s_lo) / 2
         lo_n, hi_n = (_rod_silhouette_offsets(nominal_d / 2 * f, lat_C, Hc - nominal_d / 2 * f) for f in (0.94, 1.06))
+        h_lo, h_hi = (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now
+        s = _pair_samples(win, h_lo, h_hi, 0.006)
+        g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
+                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r)
         zero = np.zeros(m)
-        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win,
-                                               (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now,
-                                               size_bias=0.15)
+        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=0.15)
         ok = _strong(st_hi) & _strong(st_lo)
         if ok.sum() < 4:
             return None
@@ -615,13 +624,19 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         span = (EXTENT_WIN_M if ext is not None else END_SPAN_M) if it == 0 else WIN_M[-1]
         de = DS_M / 2
         a_grid = np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + de / 2, de)
-        se = np.arange(0.0, float(a_grid[-1]) * k_top + 0.006, DS_M)
+        se_end = float(a_grid[-1]) * k_top + 0.006
         ev = []
         for sign in (1.0, -1.0):
             A = sign * a_grid
             far = sign * (A - ax_C) > 0  # the camera's foot lies inside this end
             pos_top = sign * (ax_C + (A - ax_C) * k_top)
             pos_bot = sign * (ax_C + (A - ax_C) * k_bot)
+            # the samples of the line from the centre out that the positions read (and 3 more each
+            # side for the derivative): the same grid as from the centre, only the part used
+            used = np.concatenate([pos_top, pos_bot[~far]])
+            i0 = max(0, int(math.floor(float(used.min()) / DS_M)) - 3)
+            i1 = min(int(math.ceil(se_end / DS_M)), int(math.ceil(float(used.max()) / DS_M)) + 4)
+            se = np.arange(i0, i1) * DS_M
             g = sp.gradient(c + lats[:, None] * v, sign * u, se, r).mean(axis=0)
             ev.append(np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g)))
         tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at a_grid[i], − end at −a_grid[j]
