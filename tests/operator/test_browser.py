@@ -206,7 +206,7 @@ def test_protective_stop_raises_an_alarm_that_clears_after_the_unlock(page, sim,
     login(page, sim.operator_token, who="unlocker")
     sim.cells[0].mock.control.inject("pstop_at")
     alarm = 'ul#alarms li.active[data-kind="protective-stop"]'
-    page.wait_for_selector(alarm, timeout=15_000)
+    page.wait_for_selector(alarm, timeout=45_000)  # the 3x deadline margin of tests.conftest.wait_for
     page.wait_for_selector("#btn-unlock", state="visible")
     page.screenshot(path=str(shots / "operator-protective-stop.png"))
     alarm_id = page.get_attribute(alarm, "id").removeprefix("alarm-")

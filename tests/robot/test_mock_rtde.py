@@ -301,8 +301,10 @@ def test_servoJ_tracks_its_target(fresh, recv, ctl):
 def test_stop_script_ends_the_program(fresh, recv, ctl):
     assert ctl.isProgramRunning()
     ctl.stopScript()
-    assert not ctl.isProgramRunning()
-    assert recv.getRuntimeState() == 1
+    # both clients read the controller's state from their RTDE streams, which arrive on their own
+    # schedule: wait for the stopped state to reach them
+    wait_for(lambda: not ctl.isProgramRunning(), 2, what="the program stopped (control client)")
+    wait_for(lambda: recv.getRuntimeState() == 1, 2, what="runtime state 1, stopped (receive client)")
     assert not ctl.moveL(recv.getActualTCPPose(), 0.25, 1.2)
     assert ctl.reuploadScript()
     wait_for(ctl.isProgramRunning, 5, what="the re-uploaded program to run")
