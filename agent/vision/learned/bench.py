@@ -90,30 +90,24 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
         det.reused = 0
         seed_t = timed(seed_fn)
         ours_t = timed(ours)
-        fresh = Pipeline(cfg, track=False)  # every stage on every frame
-        seq2 = [0]
 
-        def ours_fresh(img):
-            seq2[0] += 1
-            fresh.process(Frame(image_bgr=img, seq=seq2[0], stamp_ns=seq2[0], source="bench"))
+        def timed_pipeline(p: Pipeline) -> list[float]:
+            n = [0]
 
-        for img in stream[:5]:
-            ours_fresh(img)
-        fresh.reset()
-        fresh_t = timed(ours_fresh)
+            def run(img):
+                n[0] += 1
+                p.process(Frame(image_bgr=img, seq=n[0], stamp_ns=n[0], source="bench"))
+
+            for img in stream[:5]:  # warm-up
+                run(img)
+            p.reset()
+            return timed(run)
+
+        fresh_t = timed_pipeline(Pipeline(cfg, track=False))  # every stage on every frame
         # the figure: markers tracked (a fixed camera), everything after them on every frame
         measuring = Pipeline(cfg)
         measuring.learned.track = False
-        seq3 = [0]
-
-        def ours_measuring(img):
-            seq3[0] += 1
-            measuring.process(Frame(image_bgr=img, seq=seq3[0], stamp_ns=seq3[0], source="bench"))
-
-        for img in stream[:5]:
-            ours_measuring(img)
-        measuring.reset()
-        measuring_t = timed(ours_measuring)
+        measuring_t = timed_pipeline(measuring)
         n_det = len(pipe.process(Frame(image_bgr=stream[-1], seq=10**6, stamp_ns=10**6, source="bench")).detections)
         # the stages, one by one, on the same frames
         st: dict[str, list[float]] = {k: [] for k in ("markers", "rectification", "inference", "decoding + NMS",
