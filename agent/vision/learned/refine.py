@@ -18,6 +18,10 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   foot lies between the ends, an end's extreme point is the top of its disc (z = d); past an end,
   the disc faces the camera and its bottom (z = 0) is the extreme, with the disc's top as a second
   edge inside. The position is the middle of the top line (z = d), straight above the axis.
+- long parts (rods, bars): the extent along the length comes from where both long sides run
+  (`_extent`), so a cap's boundary, a neighbour's edge or the part's shadow does not hold an end;
+  a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
+  completed from the free end (`complete_hidden_end`).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from schemas.config import ObjectSpec
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
-EXTENT_STEP_M = 0.001  # spacing of the silhouette samples along a rod's axis
+EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
 EXTENT_SIDE_M = {"rod": 0.00125, "box": 0.00125}  # half window across a long side, around the fitted line
 EXTENT_AGREE_M = 0.0015  # a bar's fit and its extent agree within this (centre; twice this for the length)
