@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -43,9 +44,9 @@ def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: fl
         time.sleep(interval_s)
 
 
-@pytest.fixture
-def router_endpoint() -> Iterator[str]:
-    """A `pickcell router` child process on a free loopback port; yields its endpoint."""
+@contextlib.contextmanager
+def running_router() -> Iterator[str]:
+    """A `pickcell router` child process on a free loopback port; yields its endpoint, stops it."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen([*pickcell_cmd(), "router", "--listen", endpoint], cwd=REPO,
@@ -56,6 +57,13 @@ def router_endpoint() -> Iterator[str]:
         yield endpoint
     finally:
         stop_process(proc)
+
+
+@pytest.fixture
+def router_endpoint() -> Iterator[str]:
+    """A `pickcell router` per test (`running_router`)."""
+    with running_router() as endpoint:
+        yield endpoint
 
 
 # ----------------------------------------------------------------------------- mock UR controller

@@ -7,7 +7,7 @@ import subprocess
 import sys
 import textwrap
 
-from tests.conftest import REPO
+from tests.conftest import REPO, wait_for
 
 HUNG = textwrap.dedent("""
     import subprocess, sys, threading
@@ -41,7 +41,7 @@ def test_a_hung_stop_kills_the_children_and_exits_1():
     assert r.returncode == 1, r.stderr
     assert "ended" not in r.stdout
     assert "stopping the test cell hung; every child process was killed" in r.stderr
-    assert not _alive(pid)
+    wait_for(lambda: not _alive(pid), 5, what="the killed child gone")  # SIGKILL lands asynchronously
 
 
 def test_a_stop_in_time_is_left_alone():
