@@ -697,12 +697,8 @@ def _near(c: np.ndarray, u: np.ndarray, half_l: float, half_w: float, others: tu
 
 def _blocked(p: np.ndarray, others: tuple[Box, ...], margin_m: float) -> bool:
     """Does a point of the workspace plane lie on (or within `margin_m` of) another part's box?"""
-    for o in others:
-        d = p - np.array([o.x_m, o.y_m])
-        uo = np.array([math.cos(o.yaw_rad), math.sin(o.yaw_rad)])
-        if abs(float(d @ uo)) <= o.length_m / 2 + margin_m and abs(float(d[0] * -uo[1] + d[1] * uo[0])) <= o.width_m / 2 + margin_m:
-            return True
-    return False
+    return any(_inside(p[None, :], np.array([o.x_m, o.y_m]), np.array([math.cos(o.yaw_rad), math.sin(o.yaw_rad)]),
+                       o.length_m / 2, o.width_m / 2, margin_m) for o in others)
 
 
 def complete_hidden_end(out: Refined, nominal_length_m: float, others: tuple[Box, ...]) -> Refined:
