@@ -19,7 +19,8 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   the disc faces the camera and its bottom (z = 0) is the extreme, with the disc's top as a second
   edge inside. The position is the middle of the top line (z = d), straight above the axis.
 - long parts (rods, bars): the extent along the length comes from where both long sides run
-  (`_extent`), so a cap's boundary, a neighbour's edge or the part's shadow does not hold an end;
+  (`_extent`), so a cap's boundary, a neighbour's edge or the part's shadow does not hold an end
+  (a cast shadow is the table's colour darkened and, unlike a cylinder's top, flat across);
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
   completed from the free end (`complete_hidden_end`).
 """
@@ -53,6 +54,13 @@ NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-che
 ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
 ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
+SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of its colour (ambient and what it lets by)
+SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
+SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
+DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
+TABLE_BESIDE_M = 0.004
+SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
+SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)  # the table's colour is read this far outside each long side
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
 
@@ -414,7 +422,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         end_win = WIN_M[1]
         moved = False
         if ext is not None:
-            shift, ext_len = 0.5 * (ext[0] + ext[1]), ext[0] - ext[1]
+            shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
         if moved or _near(np.array([cx, cy]), u, length / 2, width / 2, others, NEAR_M):
@@ -511,8 +519,31 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
 
 
+@dataclass(frozen=True)
+class Extent:
+    """A long part's extent along its axis from the searched centre (m), and how far a
+    table-darkened run between its sides continues past each end (m)."""
+    plus_m: float
+    minus_m: float
+    dark_plus_m: float = 0.0
+    dark_minus_m: float = 0.0
+
+
+def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
+    """Is each colour (n, 3) the table's darkened (a cast shadow: the same colour scaled by
+    SHADOW_K, within SHADOW_TOL)? Colour agnostic: the table is measured beside the part."""
+    t = np.asarray(table_bgr, np.float64)
+    tt = float(t @ t)
+    if tt < 1.0:
+        return np.zeros(len(bgr), bool)
+    k = (bgr @ t) / tt
+    res = np.abs(bgr - k[:, None] * t[None, :]).max(axis=1)
+    return (k >= SHADOW_K[0]) & (k <= SHADOW_K[1]) & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * float(t.max()))
+
+
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
-            nominal_L: float, window_m: float, colour_tol: float | None = None) -> tuple[float, float] | None:
+            nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False
+            ) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -520,8 +551,11 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     side evidence above the table's level is the part (the network's length and centre are its
     least certain outputs). `colour_tol` (a part of one colour): the middle line must also keep
     the colour of the part's middle within this (grey levels, any channel), so the part's cast
-    shadow, whose edges run along the sides too, is not taken for more of it. None when the sides
-    do not stand out from the table."""
+    shadow, whose edges run along the sides too, is not taken for more of it. A sample whose
+    colour is the table's darkened (`shadow_like`; for a `rounded` part, a rod, also flat across,
+    where a cylinder is shaded) counts a little against the stretch, and the run of such samples
+    just past each end is returned (`Extent.dark_*`): a shadow, or a dark cap colour cannot tell
+    from one, where the end's own edge decides. None when the sides do not stand out from the table."""
     reach = 0.53 * nominal_L + END_SPAN_M
     a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
     n = len(a)
@@ -539,11 +573,36 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         return None
     tau = level_out + EXTENT_LEVEL * (level_in - level_out)
     covered = ev > tau
-    if colour_tol is not None:
-        col = sp.colours(base, z_m)
-        ref = np.median(col[np.abs(a) <= 0.25 * nominal_L], axis=0)
-        covered &= np.abs(col - ref).max(axis=1) <= colour_tol
-    Q = np.concatenate([[0.0], np.cumsum(np.where(covered, 1.0, -1.0))])  # +1 per covered sample, -1 per bare
+    middle = np.abs(a) <= 0.25 * nominal_L
+    dark = np.zeros(n, bool)
+    if not rounded:  # a flat top of one colour (`colour_tol`), or no colour test
+        col = sp.colours(np.concatenate([base, base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]),
+                         z_m).reshape(3, n, 3)
+        if colour_tol is not None:
+            ref = np.median(col[0][middle], axis=0)
+            covered &= np.abs(col[0] - ref).max(axis=1) <= colour_tol
+        table = max((np.median(col[k], axis=0) for k in (1, 2)), key=lambda t: float(t.sum()))  # a shadow darkens one side
+        dark = shadow_like(col[0], table)
+        if np.mean(dark[middle]) >= 0.5:
+            dark[:] = False
+    else:
+        # the part's cast shadow has edges along both sides too: a sample that is the table's colour
+        # darkened and flat across (a cylinder's top is shaded across its width) is not the part,
+        # unless the part's own middle looks so (then neither tells)
+        mid = 0.5 * (off_hi + off_lo)
+        half = 0.5 * (off_hi - off_lo)
+        lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
+        lines += [base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]
+        col = sp.colours(np.concatenate(lines), z_m).reshape(5, n, 3)
+        table = max((np.median(col[k], axis=0) for k in (3, 4)), key=lambda t: float(t.sum()))  # a shadow darkens one side
+        # flat towards one side at least: a shadow may lie shifted across, half on the table
+        across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
+        across = np.median(np.stack([np.roll(across, k) for k in (-2, -1, 0, 1, 2)]), axis=0)  # noise
+        flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
+        dark = shadow_like(col[0], table) & flat
+        if np.mean(dark[middle]) >= 0.5:
+            dark[:] = False
+    Q = np.concatenate([[0.0], np.cumsum(np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), -1.0))])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
     best, arg = -np.inf, None
@@ -552,9 +611,18 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         i = int(np.argmax(tot))
         if tot[i] > best:
             best, arg = float(tot[i]), (i, i + k - 1)
-    if arg is None or (arg[1] - arg[0] + 1 + best) / 2 < EXTENT_COVERED * (arg[1] - arg[0] + 1):
+    if arg is None or int(np.count_nonzero(covered[arg[0]:arg[1] + 1])) < EXTENT_COVERED * (arg[1] - arg[0] + 1):
         return None  # the sides do not run along the stretch: the lines are off the part (a wrong yaw)
-    return float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2
+    # beyond each end, the table-darkened run between the sides: the part's shadow, or a dark cap
+    # that colour cannot tell from one (the ends' own edges decide there)
+    grey = covered & dark
+    grow = []
+    for i, step in ((arg[1] + 1, 1), (arg[0] - 1, -1)):
+        k = 0
+        while 0 <= i + step * k < n and (grey[i + step * k] or (0 <= i + step * (k + 1) < n and grey[i + step * (k + 1)])):
+            k += 1
+        grow.append(k * EXTENT_STEP_M)
+    return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1])
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
@@ -613,9 +681,9 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         ax_C = float((C[:2] - c) @ u)
         if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
-            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"])
+            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True)
             if ext is not None:
-                c = c + 0.5 * (ext[0] + ext[1]) * u
+                c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
         # --- the ends, along the axis on the plane z = r
         k_top = (Hc - r) / (Hc - 2 * r)
@@ -626,11 +694,15 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # (the network's length is its least certain output); each end's evidence at distance a
         # from the current centre: its disc's top (camera's foot inside the end), or top and bottom
         span = (EXTENT_WIN_M if ext is not None else END_SPAN_M) if it == 0 else WIN_M[-1]
+        # past an end of the extent, its table-darkened run (a shadow, or a dark cap) is searched too,
+        # each millimetre of it taken costing a little of that end's best evidence
+        half_ext = 0.5 * (ext.plus_m - ext.minus_m) if (it == 0 and ext is not None) else 0.0
+        dark = (ext.dark_plus_m, ext.dark_minus_m) if (it == 0 and ext is not None) else (0.0, 0.0)
         de = DS_M / 2
-        a_grid = np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + de / 2, de)
-        se_end = float(a_grid[-1]) * k_top + 0.006
+        grids = [np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + d + de / 2, de) for d in dark]
+        se_end = float(max(grids[0][-1], grids[1][-1])) * k_top + 0.006
         ev = []
-        for sign in (1.0, -1.0):
+        for sign, a_grid, d in ((1.0, grids[0], dark[0]), (-1.0, grids[1], dark[1])):
             A = sign * a_grid
             far = sign * (A - ax_C) > 0  # the camera's foot lies inside this end
             pos_top = sign * (ax_C + (A - ax_C) * k_top)
@@ -642,13 +714,17 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             i1 = min(int(math.ceil(se_end / DS_M)), int(math.ceil(float(used.max()) / DS_M)) + 4)
             se = np.arange(i0, i1) * DS_M
             g = sp.gradient(c + lats[:, None] * v, sign * u, se, r).mean(axis=0)
-            ev.append(np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g)))
-        tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at a_grid[i], − end at −a_grid[j]
-        length_ok = np.abs(a_grid[:, None] + a_grid[None, :] - nominal_L) <= 0.06 * nominal_L
-        shift_ok = np.abs(a_grid[:, None] - a_grid[None, :]) <= 2 * span
+            e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
+            if d > 0:
+                e = e - DARK_COST_PER_M * float(e.max()) * np.maximum(a_grid - half_ext, 0.0)
+            ev.append(e)
+        tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at grids[0][i], − end at −grids[1][j]
+        length_ok = np.abs(grids[0][:, None] + grids[1][None, :] - nominal_L) <= 0.06 * nominal_L
+        shift = grids[0][:, None] - grids[1][None, :]
+        shift_ok = (shift <= 2 * span + dark[0]) & (shift >= -2 * span - dark[1])
         tot = np.where(length_ok & shift_ok, tot, -np.inf)
         i, j = np.unravel_index(int(np.argmax(tot)), tot.shape)
-        ends = [float(a_grid[i]), -float(a_grid[j])]
+        ends = [float(grids[0][i]), -float(grids[1][j])]
         a_plus, a_minus = ends
         c = c + 0.5 * (a_plus + a_minus) * u
         length = a_plus - a_minus
