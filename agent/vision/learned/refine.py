@@ -128,22 +128,27 @@ class EdgeSampler:
         return out.reshape(*shape, 3).astype(np.float32)
 
     def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float,
-                 inside_bgr: np.ndarray | None = None) -> np.ndarray:
+                 inside_bgr: np.ndarray | None = None, shadow_of: np.ndarray | None = None) -> np.ndarray:
         """Colour gradient magnitude along lines origin + s·dir: (n_lines, len(s)) per metre of s.
         `inside_bgr` (a part of one colour, lines pointing out of it): where the colour 1 mm before
         a sample (inwards) is not the part's, its evidence is cut to a fifth — a neighbour's edge
-        just outside the part has the table or the neighbour on its inner side."""
+        just outside the part has the table or the neighbour on its inner side. `shadow_of` (the
+        table's colour): the same where the colour 1 mm inwards is the table's darkened — the outer
+        edge of the part's cast shadow lying alongside."""
         dirs = np.broadcast_to(dirs, origins.shape)
         pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
         v = self.colours(pts, z_m)
-        if inside_bgr is not None:
-            g = self._magnitude(v, s)
-            back = int(round(INSIDE_BACK_M / (s[1] - s[0])))
-            if 0 < back < len(s):
-                off = np.abs(v[:, :-back] - inside_bgr).max(axis=2) > INSIDE_COLOUR_TOL
-                g[:, back:] *= np.where(off, 0.2, 1.0).astype(np.float32)
-            return g
-        return self._magnitude(v, s)
+        g = self._magnitude(v, s)
+        back = int(round(INSIDE_BACK_M / (s[1] - s[0])))
+        if (inside_bgr is not None or shadow_of is not None) and 0 < back < len(s):
+            inner = v[:, :-back]
+            off = np.zeros(inner.shape[:2], bool)
+            if inside_bgr is not None:
+                off |= np.abs(inner - inside_bgr).max(axis=2) > INSIDE_COLOUR_TOL
+            if shadow_of is not None:
+                off |= shadow_like(inner.reshape(-1, 3), shadow_of).reshape(off.shape)
+            g[:, back:] *= np.where(off, 0.2, 1.0).astype(np.float32)
+        return g
 
     @staticmethod
     def _magnitude(v: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -625,12 +630,32 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1])
 
 
+def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, width: float, z_m: float
+                  ) -> np.ndarray | None:
+    """The table's colour beside a part (the brighter of the two sides' medians, TABLE_BESIDE_M
+    and twice that outside its long sides: a cast shadow darkens one side), for telling its
+    shadow from it; None where the part's own middle is the table's colour darkened (then
+    colour cannot tell its shadow from it)."""
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    v = np.array([-u[1], u[0]])
+    a = np.linspace(-0.4, 0.4, 9) * length
+    sides = []
+    for sgn in (1.0, -1.0):
+        off = np.array([width / 2 + TABLE_BESIDE_M, width / 2 + 2 * TABLE_BESIDE_M])
+        pts = c + a[:, None, None] * u + sgn * off[None, :, None] * v
+        sides.append(np.median(sp.colours(pts.reshape(-1, 2), z_m), axis=0))
+    table = max(sides, key=lambda t: float(t.sum()))
+    middle = sp.part_colour(c, u, v, length / 2, width / 2, z_m)
+    return None if shadow_like(middle[None, :], table)[0] else table
+
+
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
                nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"],
                windows: tuple[float, ...] = WIN_M) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
+    shadow_of = _table_beside(sp, np.array([cx, cy]), yaw, length, diameter, diameter / 2)
     for it in range(iterations):
         win = windows[min(it, len(windows) - 1)]
         r = diameter / 2
@@ -650,7 +675,8 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         h_lo, h_hi = (lo_n[1] - lo_n[0]) / 2 - half_now, (hi_n[1] - hi_n[0]) / 2 - half_now
         s = _pair_samples(win, h_lo, h_hi, 0.006)
         g = sp.gradient(np.concatenate([base + s_hi * v, base + s_lo * v]),
-                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r)
+                        np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r,
+                        shadow_of=shadow_of)
         zero = np.zeros(m)
         e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=0.15)
         ok = _strong(st_hi) & _strong(st_lo)
