@@ -59,6 +59,8 @@ SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey l
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
 TABLE_BESIDE_M = 0.004
+EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
+EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
 SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)  # the table's colour is read this far outside each long side
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
@@ -741,6 +743,8 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             se = np.arange(i0, i1) * DS_M
             g = sp.gradient(c + lats[:, None] * v, sign * u, se, r).mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
+            if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
+                e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
             if d > 0:
                 e = e - DARK_COST_PER_M * float(e.max()) * np.maximum(a_grid - half_ext, 0.0)
             ev.append(e)
