@@ -120,7 +120,7 @@ class EdgeSampler:
         length and two fifths of its width: on the part even when the centre is well off)."""
         a, b = np.meshgrid(np.linspace(-0.2, 0.2, 5) * half_l, np.linspace(-0.4, 0.4, 3) * half_w)
         pts = c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
-        return np.median(self.colours(pts, z_m), axis=0)
+        return _med0(self.colours(pts, z_m))
 
     def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
         """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
@@ -170,6 +170,17 @@ def _med(x: np.ndarray) -> float:
     k = n // 2
     p = np.partition(x, k)
     return float(p[k]) if n % 2 else 0.5 * float(p[k] + np.max(p[:k]))
+
+
+def _med0(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=0) for a small array (n, k), without np.median's overhead."""
+    x = np.asarray(x)
+    n = x.shape[0]
+    k = n // 2
+    if n % 2:
+        return np.partition(x, k, axis=0)[k]
+    p = np.partition(x, (k - 1, k), axis=0)
+    return 0.5 * (p[k - 1] + p[k])
 
 
 def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -521,7 +532,7 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     p1 = (y[j] - y[i]) / dx
     p0 = y[i] - p1 * x[i]
     res = np.abs(y[None, :] - (p0[:, None] + p1[:, None] * x[None, :]))
-    med = np.median(res, axis=1)
+    med = _med0(res.T)
     k = int(np.argmin(med))
     return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
 
@@ -586,9 +597,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         col = sp.colours(np.concatenate([base, base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]),
                          z_m).reshape(3, n, 3)
         if colour_tol is not None:
-            ref = np.median(col[0][middle], axis=0)
+            ref = _med0(col[0][middle])
             covered &= np.abs(col[0] - ref).max(axis=1) <= colour_tol
-        table = max((np.median(col[k], axis=0) for k in (1, 2)), key=lambda t: float(t.sum()))  # a shadow darkens one side
+        table = max((_med0(col[k]) for k in (1, 2)), key=lambda t: float(t.sum()))  # a shadow darkens one side
         dark = shadow_like(col[0], table)
         if np.mean(dark[middle]) >= 0.5:
             dark[:] = False
@@ -601,10 +612,10 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         lines += [base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]
         col = sp.colours(np.concatenate(lines), z_m).reshape(5, n, 3)
-        table = max((np.median(col[k], axis=0) for k in (3, 4)), key=lambda t: float(t.sum()))  # a shadow darkens one side
+        table = max((_med0(col[k]) for k in (3, 4)), key=lambda t: float(t.sum()))  # a shadow darkens one side
         # flat towards one side at least: a shadow may lie shifted across, half on the table
         across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
-        across = np.median(np.stack([np.roll(across, k) for k in (-2, -1, 0, 1, 2)]), axis=0)  # noise
+        across = _med0(np.stack([np.roll(across, k) for k in (-2, -1, 0, 1, 2)]))  # noise
         flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
         dark = shadow_like(col[0], table) & flat
         if np.mean(dark[middle]) >= 0.5:
@@ -645,7 +656,7 @@ def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, wid
     for sgn in (1.0, -1.0):
         off = np.array([width / 2 + TABLE_BESIDE_M, width / 2 + 2 * TABLE_BESIDE_M])
         pts = c + a[:, None, None] * u + sgn * off[None, :, None] * v
-        sides.append(np.median(sp.colours(pts.reshape(-1, 2), z_m), axis=0))
+        sides.append(_med0(sp.colours(pts.reshape(-1, 2), z_m)))
     table = max(sides, key=lambda t: float(t.sum()))
     middle = sp.part_colour(c, u, v, length / 2, width / 2, z_m)
     return None if shadow_like(middle[None, :], table)[0] else table
