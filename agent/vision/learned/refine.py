@@ -369,17 +369,21 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
     top_bgr = sp.part_colour(c, u, v, length / 2, width / 2, t_m) if by_colour else None
     pts, side_l = [], []
     init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
-    for k, (n, half, tang, half_t, m, nom_half, win) in enumerate(
-            ((u, length / 2, v, width / 2, 6, nominal[0] / 2, win_ends),
-             (v, width / 2, u, length / 2, 12, nominal[1] / 2, win_sides))):
+    dirs = ((u, length / 2, v, width / 2, 6, nominal[0] / 2, win_ends),
+            (v, width / 2, u, length / 2, 12, nominal[1] / 2, win_sides))
+    lines = []  # both directions' lines sampled in one call, on one grid of offsets
+    for n, half, tang, half_t, m, _nom_half, _win in dirs:
         a = np.linspace(-0.75, 0.75, m) * half_t
         Oa = c + n * half + a[:, None] * tang
         Ob = c - n * half + a[:, None] * tang
-        da = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0)
-        db = np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
-        s = np.arange(-win - 0.003, win + float(max(da.max(), db.max())) + 0.003 + DS_M / 2, DS_M)
-        g = sp.gradient(np.concatenate([Oa, Ob]), np.concatenate([np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]),
+        lines.append((Oa, Ob, np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0), np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)))
+    reach = max(win + float(max(da.max(), db.max())) for (_, _, _, _, _, _, win), (_, _, da, db) in zip(dirs, lines))
+    s = np.arange(-max(win_ends, win_sides) - 0.003, reach + 0.003 + DS_M / 2, DS_M)
+    g_all = sp.gradient(np.concatenate([np.concatenate([Oa, Ob]) for Oa, Ob, _, _ in lines]),
+                        np.concatenate([np.repeat(d[0][None], 2 * d[4], 0) * np.repeat([1.0, -1.0], d[4])[:, None] for d in dirs]),
                         s, t_m, inside_bgr=top_bgr)
+    for k, ((n, half, tang, half_t, m, nom_half, win), (Oa, Ob, da, db)) in enumerate(zip(dirs, lines)):
+        g = g_all[:2 * m] if k == 0 else g_all[2 * dirs[0][4]:]
         ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
         oka, okb = _strong(sa), _strong(sb)
         if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
@@ -560,8 +564,8 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
 
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
-            nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False
-            ) -> Extent | None:
+            nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
+            table_bgr: np.ndarray | None = None) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -603,23 +607,19 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         dark = shadow_like(col[0], table)
         if np.mean(dark[middle]) >= 0.5:
             dark[:] = False
-    else:
+    elif table_bgr is not None:
         # the part's cast shadow has edges along both sides too: a sample that is the table's colour
-        # darkened and flat across (a cylinder's top is shaded across its width) is not the part,
-        # unless the part's own middle looks so (then neither tells)
+        # darkened and flat across (a cylinder's top is shaded across its width) is not the part
+        # (`table_bgr`: None where the part's own middle looks so, then neither tells)
         mid = 0.5 * (off_hi + off_lo)
         half = 0.5 * (off_hi - off_lo)
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
-        lines += [base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]
-        col = sp.colours(np.concatenate(lines), z_m).reshape(5, n, 3)
-        table = max((_med0(col[k]) for k in (3, 4)), key=lambda t: float(t.sum()))  # a shadow darkens one side
+        col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         # flat towards one side at least: a shadow may lie shifted across, half on the table
         across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
         across = _med0(np.stack([np.roll(across, k) for k in (-2, -1, 0, 1, 2)]))  # noise
         flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
-        dark = shadow_like(col[0], table) & flat
-        if np.mean(dark[middle]) >= 0.5:
-            dark[:] = False
+        dark = shadow_like(col[0], table_bgr) & flat
     Q = np.concatenate([[0.0], np.cumsum(np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), -1.0))])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
@@ -648,18 +648,20 @@ def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, wid
     """The table's colour beside a part (the brighter of the two sides' medians, TABLE_BESIDE_M
     and twice that outside its long sides: a cast shadow darkens one side), for telling its
     shadow from it; None where the part's own middle is the table's colour darkened (then
-    colour cannot tell its shadow from it)."""
+    colour cannot tell its shadow from it). One sampling call: 9 x 2 points a side, and the
+    5 x 3 grid of `EdgeSampler.part_colour`."""
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
     a = np.linspace(-0.4, 0.4, 9) * length
-    sides = []
-    for sgn in (1.0, -1.0):
-        off = np.array([width / 2 + TABLE_BESIDE_M, width / 2 + 2 * TABLE_BESIDE_M])
-        pts = c + a[:, None, None] * u + sgn * off[None, :, None] * v
-        sides.append(_med0(sp.colours(pts.reshape(-1, 2), z_m)))
-    table = max(sides, key=lambda t: float(t.sum()))
-    middle = sp.part_colour(c, u, v, length / 2, width / 2, z_m)
-    return None if shadow_like(middle[None, :], table)[0] else table
+    off = np.array([width / 2 + TABLE_BESIDE_M, width / 2 + 2 * TABLE_BESIDE_M])
+    side = (c + a[:, None, None] * u + off[None, :, None] * v).reshape(-1, 2)
+    other = (c + a[:, None, None] * u - off[None, :, None] * v).reshape(-1, 2)
+    ga, gb = np.meshgrid(np.linspace(-0.2, 0.2, 5) * length / 2, np.linspace(-0.4, 0.4, 3) * width / 2)
+    middle = c + ga.reshape(-1, 1) * u + gb.reshape(-1, 1) * v
+    col = sp.colours(np.concatenate([side, other, middle]), z_m)
+    k = len(side)
+    table = max((_med0(col[:k]), _med0(col[k:2 * k])), key=lambda t: float(t.sum()))
+    return None if shadow_like(_med0(col[2 * k:])[None, :], table)[0] else table
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
@@ -720,7 +722,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         ax_C = float((C[:2] - c) @ u)
         if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
-            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True)
+            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of)
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
@@ -740,19 +742,24 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         de = DS_M / 2
         grids = [np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + d + de / 2, de) for d in dark]
         se_end = float(max(grids[0][-1], grids[1][-1])) * k_top + 0.006
-        ev = []
-        for sign, a_grid, d in ((1.0, grids[0], dark[0]), (-1.0, grids[1], dark[1])):
+        ends_at = []
+        for sign, a_grid in ((1.0, grids[0]), (-1.0, grids[1])):
             A = sign * a_grid
             far = sign * (A - ax_C) > 0  # the camera's foot lies inside this end
             pos_top = sign * (ax_C + (A - ax_C) * k_top)
             pos_bot = sign * (ax_C + (A - ax_C) * k_bot)
-            # the samples of the line from the centre out that the positions read (and 3 more each
-            # side for the derivative): the same grid as from the centre, only the part used
-            used = np.concatenate([pos_top, pos_bot[~far]])
-            i0 = max(0, int(math.floor(float(used.min()) / DS_M)) - 3)
-            i1 = min(int(math.ceil(se_end / DS_M)), int(math.ceil(float(used.max()) / DS_M)) + 4)
-            se = np.arange(i0, i1) * DS_M
-            g = sp.gradient(c + lats[:, None] * v, sign * u, se, r).mean(axis=0)
+            ends_at.append((far, pos_top, pos_bot, np.concatenate([pos_top, pos_bot[~far]])))
+        # the samples of the lines from the centre out that the positions read (and 3 more each side
+        # for the derivative), both ends' lines in one call: the same grid as from the centre
+        used = np.concatenate([e[3] for e in ends_at])
+        i0 = max(0, int(math.floor(float(used.min()) / DS_M)) - 3)
+        i1 = min(int(math.ceil(se_end / DS_M)), int(math.ceil(float(used.max()) / DS_M)) + 4)
+        se = np.arange(i0, i1) * DS_M
+        nl = len(lats)
+        g2 = sp.gradient(np.tile(c + lats[:, None] * v, (2, 1)), np.repeat(np.array([u, -u]), nl, axis=0), se, r)
+        ev = []
+        for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark)):
+            g = g2[k * nl:(k + 1) * nl].mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
             if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
                 e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
