@@ -44,7 +44,8 @@ EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's 
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
 EXTENT_SIDE_M = {"rod": 0.00125, "box": 0.00125}  # half window across a long side, around the fitted line
 EXTENT_AGREE_M = 0.0015  # a bar's fit and its extent agree within this (centre; twice this for the length)
-HIDDEN_SHORT = 0.95  # a long part measured shorter than this of its nominal length may have a hidden end
+HIDDEN_SHORT = 0.93  # a long part measured shorter than this of its nominal length may have a hidden end
+# (below the family's 5 % tolerance with a margin for the measurement: a part at the short end is not completed)
 HIDDEN_MARGIN_M = 0.005  # an end this close to another part's box is against it
 EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey levels; shading, highlights)
 EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
@@ -59,6 +60,8 @@ SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey l
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
 TABLE_BESIDE_M = 0.004
+END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
+END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -757,10 +760,22 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         se = np.arange(i0, i1) * DS_M
         nl = len(lats)
         g2 = sp.gradient(np.tile(c + lats[:, None] * v, (2, 1)), np.repeat(np.array([u, -u]), nl, axis=0), se, r)
+        # an end has the rod's colour inside it all the way in (a cap covers a fifth of the length
+        # at least): the colours just inside a candidate and further in (END_COLOUR_IN_M) agree; a
+        # neighbour's edge past the end has the neighbour or the table just inside it
+        tip = c + tip_lat * v
+        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip for sign, e in zip((1.0, -1.0), ends_at)
+                                for d_in in END_COLOUR_IN_M])
+        col_in = sp.colours(inner, r)
         ev = []
+        at = 0
         for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark)):
             g = g2[k * nl:(k + 1) * nl].mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
+            na = len(a_grid)
+            near_in, far_in = col_in[at:at + na], col_in[at + na:at + 2 * na]
+            at += 2 * na
+            e = e * np.where(np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL, 0.2, 1.0)
             if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
                 e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
             if d > 0:
