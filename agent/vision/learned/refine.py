@@ -60,6 +60,7 @@ SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey l
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
 TABLE_BESIDE_M = 0.004
+SHADOW_MIDDLE = 0.6  # a rod whose middle is this much shadow-like was measured on its shadow
 END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
@@ -798,6 +799,56 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     return Refined(cx, cy, diameter, wrap_half(yaw), float(length), float(diameter), rms, True)
 
 
+def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...]) -> tuple[float, float]:
+    """The shares of a rod's middle line (25 samples over 80 % of its length, on its axis plane)
+    that are flat across (a cylinder's top is shaded across its width; a shadow or the table is
+    not), and that look like a cast shadow besides (flat, and the colour of either side's
+    surroundings darkened)."""
+    u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
+    v = np.array([-u[1], u[0]])
+    r = out.width_m / 2
+    a = np.linspace(-0.4, 0.4, 25) * out.length_m
+    base = np.array([out.x_m, out.y_m]) + a[:, None] * u
+    col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r).reshape(3, -1, 3)
+    across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
+    flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
+    dark = np.zeros(len(a), bool)
+    for t in beside:
+        dark |= shadow_like(col[0], t) & flat
+    return float(flat.mean()), float(dark.mean())
+
+
+def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, cy: float, yaw: float,
+                    width: float) -> Refined:
+    """A rod measured on its own cast shadow lying alongside (the shadow's edges run along the
+    sides too, and the network's box (cx, cy, yaw, width) can sit across rod and shadow): where
+    the measured middle is the surroundings' colour darkened and flat across, the rod is looked
+    for one diameter to each side, and taken where its middle is shaded like a cylinder's."""
+    u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
+    v = np.array([-u[1], u[0]])
+    r = out.width_m / 2
+    a = np.linspace(-0.4, 0.4, 9) * out.length_m
+    c = np.array([out.x_m, out.y_m])
+    off = np.array([r + TABLE_BESIDE_M, r + 2 * TABLE_BESIDE_M])
+    col = sp.colours(np.concatenate([(c + a[:, None, None] * u + sgn * off[None, :, None] * v).reshape(-1, 2)
+                                     for sgn in (1.0, -1.0)]), r)
+    beside = (_med0(col[:2 * len(a)]), _med0(col[2 * len(a):]))
+    _, dark = _middle_looks(sp, out, beside)
+    if dark < SHADOW_MIDDLE:
+        return out
+    best = None
+    for sgn in (1.0, -1.0):
+        p = c + sgn * out.width_m * v
+        cand = refine_rod(sp, float(p[0]), float(p[1]), out.yaw_rad, out.length_m, out.width_m, spec.height_m,
+                          spec.width_m)
+        if cand is None or _across(cand, cx, cy, yaw) > 0.5 * max(width, 0.005) + 0.006:
+            continue
+        flat, _ = _middle_looks(sp, cand, beside)
+        if flat < 1 - SHADOW_MIDDLE and (best is None or flat < best[0]):
+            best = (flat, cand)
+    return out if best is None else best[1]
+
+
 # ----------------------------------------------------------------------------- dispatch
 
 
@@ -878,6 +929,8 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
             again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
                                windows=ROD_NARROW_WIN_M)
             out = again if again is not None else out
+        if out is not None:
+            out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
