@@ -62,7 +62,8 @@ DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses 
 TABLE_BESIDE_M = 0.004
 SHADOW_MIDDLE = 0.6  # a rod whose middle is this much shadow-like was measured on its shadow
 END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
-END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
+END_COLOUR_TOL = 25.0
+END_REF_IN_M = 0.006  # ... and, past an extent's end, with the colour this far inside that end  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -767,7 +768,10 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         tip = c + tip_lat * v
         inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip for sign, e in zip((1.0, -1.0), ends_at)
                                 for d_in in END_COLOUR_IN_M])
-        col_in = sp.colours(inner, r)
+        # and, past an extent's end with nothing dark beyond it, the rod's colour there
+        ref_at = [tip + sign * (half_ext - END_REF_IN_M) * u for sign in (1.0, -1.0)]
+        col_in = sp.colours(np.concatenate([inner, np.array(ref_at)]), r)
+        col_ref, col_in = col_in[-2:], col_in[:-2]
         ev = []
         at = 0
         for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark)):
@@ -776,7 +780,10 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             na = len(a_grid)
             near_in, far_in = col_in[at:at + na], col_in[at + na:at + 2 * na]
             at += 2 * na
-            e = e * np.where(np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL, 0.2, 1.0)
+            off = np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL
+            if half_ext > 0 and d == 0:
+                off |= np.abs(near_in - col_ref[k]).max(axis=1) > END_COLOUR_TOL
+            e = e * np.where(off, 0.2, 1.0)
             if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
                 e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
             if d > 0:
