@@ -39,6 +39,7 @@ from schemas.config import ObjectSpec
 
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
+BAR_WIN_M = 0.004  # a box's first pass (the network is within ~2.5 mm on a bar; its extent is searched after)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
 EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
@@ -437,7 +438,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     top face, can hold an end's picks) and, where the extent disagrees or another part's box is
     near (`others`), a last pass from the extent with narrow windows and the top's colour inside
     each edge (a touching neighbour's parallel edge)."""
-    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[0], WIN_M[0])
+    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, BAR_WIN_M, BAR_WIN_M)
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
