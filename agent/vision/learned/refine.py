@@ -438,7 +438,8 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     top face, can hold an end's picks) and, where the extent disagrees or another part's box is
     near (`others`), a last pass from the extent with narrow windows and the top's colour inside
     each edge (a touching neighbour's parallel edge)."""
-    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, BAR_WIN_M, BAR_WIN_M)
+    near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
+    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, BAR_WIN_M, BAR_WIN_M, by_colour=near)
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
@@ -453,7 +454,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
-        if moved or _near(np.array([cx, cy]), u, length / 2, width / 2, others, NEAR_M):
+        if moved:
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
             if again is not None:
                 cx, cy, yaw, length, width, rms = again
