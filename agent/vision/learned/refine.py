@@ -39,7 +39,7 @@ from schemas.config import ObjectSpec
 
 DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
-BAR_WIN_M = 0.004  # a box's first pass (the network is within ~2.5 mm on a bar; its extent is searched after)
+FIRST_WIN_M = 0.004  # a box's first pass and a puck's (the network is within ~2.5 mm on a bar, whose extent is searched after, ~1.5 mm on a puck)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
 EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
@@ -439,7 +439,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     near (`others`), a last pass from the extent with narrow windows and the top's colour inside
     each edge (a touching neighbour's parallel edge)."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
-    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, BAR_WIN_M, BAR_WIN_M, by_colour=near)
+    fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
@@ -471,7 +471,7 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     rms = 0.0
     for it in range(iterations):
-        win = WIN_M[min(it, len(WIN_M) - 1)]
+        win = FIRST_WIN_M  # the network is within ~1.5 mm on a puck
         c = np.array([cx, cy])
         edge = c + radius * nrm
         # the bottom rim seen on the top's plane: centre shifted towards the foot, radius shrunk
