@@ -624,18 +624,23 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         # flat towards one side at least: a shadow may lie shifted across, half on the table
         across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
-        across = _med0(np.stack([np.roll(across, k) for k in (-2, -1, 0, 1, 2)]))  # noise
+        # noise: a running median of 5 (wrapping at the ends, as np.roll would)
+        across = np.partition(np.lib.stride_tricks.sliding_window_view(np.pad(across, 2, mode="wrap"), 5), 2, axis=1)[:, 2]
         flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
         dark = shadow_like(col[0], table_bgr) & flat
     Q = np.concatenate([[0.0], np.cumsum(np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), -1.0))])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
     best, arg = -np.inf, None
-    for k in range(max(lo_k, 1), min(hi_k, n - 1) + 1):  # stretches of k samples
-        tot = Q[k:] - Q[:-k]
-        i = int(np.argmax(tot))
-        if tot[i] > best:
-            best, arg = float(tot[i]), (i, i + k - 1)
+    ks = np.arange(max(lo_k, 1), min(hi_k, n - 1) + 1)  # stretches of k samples, all at once
+    if len(ks):
+        starts = np.arange(n + 1)
+        ends = starts[None, :] + ks[:, None]
+        tot = np.where(ends <= n, Q[np.minimum(ends, n)] - Q[None, :], -np.inf)
+        flat_best = np.argmax(tot, axis=1)  # per length, the first best start
+        row = int(np.argmax(tot[np.arange(len(ks)), flat_best]))  # the first length with the best sum
+        i, k = int(flat_best[row]), int(ks[row])
+        best, arg = float(tot[row, i]), (i, i + k - 1)
     if arg is None or int(np.count_nonzero(covered[arg[0]:arg[1] + 1])) < EXTENT_COVERED * (arg[1] - arg[0] + 1):
         return None  # the sides do not run along the stretch: the lines are off the part (a wrong yaw)
     # beyond each end, the table-darkened run between the sides: the part's shadow, or a dark cap
