@@ -179,6 +179,75 @@ def test_a_long_part_short_of_its_tolerance_against_a_neighbour_is_completed_fro
     assert complete_hidden_end(seen, 0.060, (puck_at_plus_end, puck_at_minus_end)) == seen  # both against parts
     full = Refined(0.10, 0.10, 0.01, 0.0, 0.059, 0.02, 0.0, True)
     assert complete_hidden_end(full, 0.060, (puck_at_plus_end,)) == full  # within tolerance: as measured
+    short = Refined(0.10, 0.10, 0.01, 0.0, 0.0565, 0.02, 0.0, True)  # a part at the family's short end (-5 %)
+    assert complete_hidden_end(short, 0.060, (Box(2, 0.9, 0.10 + 0.02825 + 0.019, 0.10, 0.04, 0.04, 0.0),)) == short
+
+
+def test_a_cast_shadow_is_the_table_darkened_whatever_its_colour():
+    from agent.vision.learned.refine import shadow_like
+
+    for table in ([128, 128, 128], [60, 180, 70], [150, 190, 215], [200, 120, 40]):
+        t = np.array(table, float)
+        shadows = np.array([t * k for k in (0.35, 0.6, 0.88)]) + np.array([2.0, -2.0, 1.0])  # noise
+        assert shadow_like(shadows, t).all(), table
+        assert not shadow_like(t[None, :], t)[0]  # the table itself
+    grey = np.array([128.0, 128.0, 128.0])
+    parts = np.array([[40.0, 160.0, 60.0], [200.0, 60.0, 60.0], [20.0, 20.0, 20.0], [230.0, 230.0, 230.0]])
+    assert not shadow_like(parts, grey).any()  # other colours, black (darker than any shadow), white
+    green = np.array([60.0, 180.0, 70.0])
+    assert not shadow_like(np.array([[70.0, 70.0, 70.0]]), green)[0]  # a grey part on a green table
+
+
+def test_rods_with_strong_cast_shadows_keep_their_ends_and_sides(cfg, monkeypatch):
+    """Low, strong light: each rod's shadow lies alongside it or runs past an end, with edges along
+    both sides like the rod's own. Network-like boxes (a few mm off) refined: with the shadow told
+    from the part (the table's colour darkened, flat across), at most 3 % of the rods are off by
+    more than 2 mm; with that test switched off, more than 8 % are."""
+    from agent.vision.camera.scene import FamilyRanges, render, sample_scene
+    from agent.vision.learned import refine as R
+    from agent.vision.workspace import WorkspaceLocator
+
+    loc = WorkspaceLocator(cfg)
+    ranges = FamilyRanges(shadow_probability=1.0, shadow=(0.8, 1.0),
+                          light_elevation_rad=(math.radians(35.0), math.radians(50.0)))
+    cases = []
+    for i in range(40):
+        rng = np.random.default_rng([777, i])
+        scene = sample_scene(cfg, rng, n_parts=int(rng.integers(1, 4)), labels=["marker"], ranges=ranges)
+        img, truth = render(cfg, scene, rng)
+        pose = loc.locate(img)
+        if pose is None:  # a marker in the shadow of a low light (the count below holds the test)
+            continue
+        sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+        C = sp.C
+        boxes = []
+        for o in truth.objects:
+            k = C[2] / (C[2] - o.position_table_m[2] / 2)
+            x, y = o.position_table_m[:2]
+            boxes.append(Box(0, 0.9, C[0] + (x - C[0]) * k, C[1] + (y - C[1]) * k, o.length_m * k, o.width_m * k,
+                             o.yaw_table_rad))
+        for j, o in enumerate(truth.objects):
+            if not o.visible:
+                continue
+            b, r2 = boxes[j], np.random.default_rng([778, i, j])
+            along, across = r2.normal(0, 0.002), r2.normal(0, 0.0007)
+            coarse = Box(0, 0.9, b.x_m + along * math.cos(b.yaw_rad) - across * math.sin(b.yaw_rad),
+                         b.y_m + along * math.sin(b.yaw_rad) + across * math.cos(b.yaw_rad),
+                         b.length_m * r2.uniform(0.97, 1.03), b.width_m, b.yaw_rad + r2.normal(0, 0.01))
+            cases.append((sp, coarse, tuple(boxes[:j] + boxes[j + 1:]), o))
+
+    def share_off() -> float:
+        errs = [math.hypot(r.x_m - o.position_table_m[0], r.y_m - o.position_table_m[1])
+                for sp, coarse, others, o in cases
+                for r in [R.refine(sp, coarse, cfg.object(o.label), others)]]
+        return sum(e > 0.002 for e in errs) / len(errs)
+
+    assert len(cases) >= 60
+    with_test = share_off()
+    assert with_test <= 0.03, with_test
+    monkeypatch.setattr(R, "shadow_like", lambda bgr, table: np.zeros(len(bgr), bool))
+    without = share_off()
+    assert without > 0.08, without
 
 
 # ----------------------------------------------------------------------------- bad input
