@@ -20,7 +20,10 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   edge inside. The position is the middle of the top line (z = d), straight above the axis.
 - long parts (rods, bars): the extent along the length comes from where both long sides run
   (`_extent`), so a cap's boundary, a neighbour's edge or the part's shadow does not hold an end
-  (a cast shadow is the table's colour darkened and, unlike a cylinder's top, flat across);
+  (a cast shadow is the table's colour darkened and, unlike a cylinder's top, flat across: it
+  counts against the extent, its outer edge does not hold a rod's side, and a rod measured on
+  its shadow lying alongside is looked for one diameter aside, `_off_the_shadow`); a rod's end
+  has one colour inside it, the rod's;
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
   completed from the free end (`complete_hidden_end`).
 """
@@ -383,12 +386,12 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
         Oa = c + n * half + a[:, None] * tang
         Ob = c - n * half + a[:, None] * tang
         lines.append((Oa, Ob, np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0), np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)))
-    reach = max(win + float(max(da.max(), db.max())) for (_, _, _, _, _, _, win), (_, _, da, db) in zip(dirs, lines))
+    reach = max(win + float(max(da.max(), db.max())) for (*_, win), (_, _, da, db) in zip(dirs, lines, strict=True))
     s = np.arange(-max(win_ends, win_sides) - 0.003, reach + 0.003 + DS_M / 2, DS_M)
     g_all = sp.gradient(np.concatenate([np.concatenate([Oa, Ob]) for Oa, Ob, _, _ in lines]),
                         np.concatenate([np.repeat(d[0][None], 2 * d[4], 0) * np.repeat([1.0, -1.0], d[4])[:, None] for d in dirs]),
                         s, t_m, inside_bgr=top_bgr)
-    for k, ((n, half, tang, half_t, m, nom_half, win), (Oa, Ob, da, db)) in enumerate(zip(dirs, lines)):
+    for k, ((n, half, _tang, _half_t, m, nom_half, win), (Oa, Ob, da, db)) in enumerate(zip(dirs, lines, strict=True)):
         g = g_all[:2 * m] if k == 0 else g_all[2 * dirs[0][4]:]
         ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
         oka, okb = _strong(sa), _strong(sb)
@@ -433,11 +436,11 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
                nominal: tuple[float, float], others: tuple[Box, ...] = ()) -> Refined | None:
-    """The rectangle fitted around the network's box; for a long box, its extent along the length
-    then checked on the long sides (`_extent`: a neighbour touching an end, or an edge inside the
-    top face, can hold an end's picks) and, where the extent disagrees or another part's box is
-    near (`others`), a last pass from the extent with narrow windows and the top's colour inside
-    each edge (a touching neighbour's parallel edge)."""
+    """The rectangle fitted around the network's box — with the top's colour checked inside each
+    edge where another part's box is near (`others`: a touching neighbour's parallel edge); for a
+    long box, its extent along the length then checked on the long sides (`_extent`: a neighbour
+    touching an end, or an edge inside the top face, can hold an end's picks) and, where the
+    extent disagrees, a last colour-checked pass from the extent with narrow windows."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
     if fit is None:
@@ -470,7 +473,7 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
     phi = np.arange(n_angles) * (2 * math.pi / n_angles)
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     rms = 0.0
-    for it in range(iterations):
+    for _it in range(iterations):
         win = FIRST_WIN_M  # the network is within ~1.5 mm on a puck
         c = np.array([cx, cy])
         edge = c + radius * nrm
@@ -631,7 +634,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     Q = np.concatenate([[0.0], np.cumsum(np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), -1.0))])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
-    best, arg = -np.inf, None
+    arg = None
     ks = np.arange(max(lo_k, 1), min(hi_k, n - 1) + 1)  # stretches of k samples, all at once
     if len(ks):
         starts = np.arange(n + 1)
@@ -640,7 +643,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         flat_best = np.argmax(tot, axis=1)  # per length, the first best start
         row = int(np.argmax(tot[np.arange(len(ks)), flat_best]))  # the first length with the best sum
         i, k = int(flat_best[row]), int(ks[row])
-        best, arg = float(tot[row, i]), (i, i + k - 1)
+        arg = (i, i + k - 1)
     if arg is None or int(np.count_nonzero(covered[arg[0]:arg[1] + 1])) < EXTENT_COVERED * (arg[1] - arg[0] + 1):
         return None  # the sides do not run along the stretch: the lines are off the part (a wrong yaw)
     # beyond each end, the table-darkened run between the sides: the part's shadow, or a dark cap
@@ -773,7 +776,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # at least): the colours just inside a candidate and further in (END_COLOUR_IN_M) agree; a
         # neighbour's edge past the end has the neighbour or the table just inside it
         tip = c + tip_lat * v
-        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip for sign, e in zip((1.0, -1.0), ends_at)
+        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip for sign, e in zip((1.0, -1.0), ends_at, strict=True)
                                 for d_in in END_COLOUR_IN_M])
         # and, past an extent's end with nothing dark beyond it, the rod's colour there
         ref_at = [tip + sign * (half_ext - END_REF_IN_M) * u for sign in (1.0, -1.0)]
@@ -781,7 +784,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         col_ref, col_in = col_in[-2:], col_in[:-2]
         ev = []
         at = 0
-        for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark)):
+        for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark, strict=True)):
             g = g2[k * nl:(k + 1) * nl].mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
             na = len(a_grid)
