@@ -58,6 +58,7 @@ INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
 NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-checked last pass
 ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
 ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
+ROD_SIZE_BIAS = 0.08  # a rod's silhouette pair leans to the larger diameters (shading makes edges inside; a shadow alongside, outside)
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of its colour (ambient and what it lets by)
 SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
@@ -708,7 +709,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                         np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r,
                         shadow_of=shadow_of)
         zero = np.zeros(m)
-        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=0.15)
+        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=ROD_SIZE_BIAS)
         ok = _strong(st_hi) & _strong(st_lo)
         if ok.sum() < 4:
             return None
