@@ -59,6 +59,9 @@ NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-che
 ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
 ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
 ROD_SIZE_BIAS = 0.08  # a rod's silhouette pair leans to the larger diameters (shading makes edges inside; a shadow alongside, outside)
+EXTENT_FAINT = 0.07  # a rod's sides above this fraction from the table's level (short of EXTENT_LEVEL) ...
+FAINT_COLOUR_TOL = 30.0  # ... over a middle this far from the table's colour and shaded across ...
+FAINT_WEIGHT = 0.5  # ... count this much in its extent (a light cap on a light table)
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of its colour (ambient and what it lets by)
 SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
@@ -608,6 +611,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     covered = ev > tau
     middle = np.abs(a) <= 0.25 * nominal_L
     dark = np.zeros(n, bool)
+    faint = np.zeros(n, bool)
     if not rounded:  # a flat top of one colour (`colour_tol`), or no colour test
         col = sp.colours(np.concatenate([base, base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]),
                          z_m).reshape(3, n, 3)
@@ -632,7 +636,12 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         across = np.partition(np.lib.stride_tricks.sliding_window_view(np.pad(across, 2, mode="wrap"), 5), 2, axis=1)[:, 2]
         flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
         dark = shadow_like(col[0], table_bgr) & flat
-    Q = np.concatenate([[0.0], np.cumsum(np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), -1.0))])
+        # a light cap on a light table: sides that only just stand out, over a middle that is neither
+        # the table nor its shadow and shaded across, count half
+        faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
+                 & (np.abs(col[0] - table_bgr).max(axis=1) > FAINT_COLOUR_TOL))
+    weight = np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), np.where(faint, FAINT_WEIGHT, -1.0))
+    Q = np.concatenate([[0.0], np.cumsum(weight)])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
     arg = None
