@@ -91,6 +91,9 @@ def test_retry_is_a_new_attempt_journaled_with_its_number(tmp_path):
         rig.see()
         first = rig.wait_terminal("d1")
         assert first["state"] == "failed" and first["attempt"] == 1, first
+        # the failed job's recovery (the arm halted and retreated) ends before a retry may start:
+        # until then the operator is told the job is running
+        assert rig.agent.wait_idle(5)
 
         rig.world.part_xyz_m = part
         rig.see()
