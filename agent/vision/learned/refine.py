@@ -55,7 +55,7 @@ EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey level
 EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
 INSIDE_BACK_M = 0.001  # a bar's top edge has the bar's colour this far inside it
 INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
-NEAR_M = 0.008  # a part's box this close to a bar's gets the bar its colour-checked last pass
+NEAR_M = 0.008  # a part's box this close to a bar's gets the bar's pass its colour check
 ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
 ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
 ROD_SIZE_BIAS = 0.08  # a rod's silhouette pair leans to the larger diameters (shading makes edges inside; a shadow alongside, outside)
@@ -67,15 +67,15 @@ SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of 
 SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
-TABLE_BESIDE_M = 0.004
+TABLE_BESIDE_M = 0.004  # the table's colour is read this far (and twice this) outside each long side
 SHADOW_MIDDLE = 0.6  # a rod whose middle is this much shadow-like was measured on its shadow
 END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
-END_COLOUR_TOL = 25.0
-END_REF_IN_M = 0.006  # ... and, past an extent's end, with the colour this far inside that end  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
+END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
+END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
-SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)  # the table's colour is read this far outside each long side
+SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
 
 
@@ -591,7 +591,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     colour is the table's darkened (`shadow_like`; for a `rounded` part, a rod, also flat across,
     where a cylinder is shaded) counts a little against the stretch, and the run of such samples
     just past each end is returned (`Extent.dark_*`): a shadow, or a dark cap colour cannot tell
-    from one, where the end's own edge decides. None when the sides do not stand out from the table."""
+    from one, where the end's own edge decides. A rod's sample whose sides only just stand out
+    (EXTENT_FAINT) over a middle neither the table's colour nor its shadow, and shaded across,
+    counts half (a light cap on a light table). None when the sides do not stand out from the table."""
     reach = 0.53 * nominal_L + END_SPAN_M
     a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
     n = len(a)
