@@ -58,6 +58,8 @@ INSIDE_COLOUR_TOL = 45.0  # ... within this (grey levels, any channel)
 NEAR_M = 0.008  # a part's box this close to a bar's gets the bar's pass its colour check
 ROD_ACROSS_MAX_M = 0.0035  # a rod's axis found further than this across the network's is measured again ...
 ROD_NARROW_WIN_M = (0.0025, 0.0015)  # ... with these windows (the network is within ~1.7 mm across)
+ROD_YAW_MAX_RAD = math.radians(4.0)  # ... or one turned further than this from the network's (within ~2.5 deg) ...
+ROD_ALONG_AGREE_M = 0.003  # ... kept where the two measurements agree along the axis within this
 ROD_SIZE_BIAS = 0.08  # a rod's silhouette pair leans to the larger diameters (shading makes edges inside; a shadow alongside, outside)
 EXTENT_FAINT = 0.07  # a rod's sides above this fraction from the table's level (short of EXTENT_LEVEL) ...
 FAINT_COLOUR_TOL = 30.0  # ... over a middle this far from the table's colour and shaded across ...
@@ -958,6 +960,14 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
             again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
                                windows=ROD_NARROW_WIN_M)
             out = again if again is not None else out
+        elif out is not None and abs(wrap_half(out.yaw_rad - box.yaw_rad)) > ROD_YAW_MAX_RAD:
+            # turned further than the network's error: a neighbour's parallel edge took a side's end;
+            # measured again close to the network's axis, kept where it agrees along the axis
+            again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
+                               windows=ROD_NARROW_WIN_M)
+            if again is not None and abs((again.x_m - out.x_m) * math.cos(out.yaw_rad)
+                                         + (again.y_m - out.y_m) * math.sin(out.yaw_rad)) <= ROD_ALONG_AGREE_M:
+                out = again
         if out is not None:
             out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width)
     elif shape == "cylinder":
