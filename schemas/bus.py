@@ -60,37 +60,11 @@ class Bus(Protocol):
 
     def queryable(self, key: str, handler: QueryHandler, *, max_bytes: int | None = None) -> Handle: ...
 
-    def _ok_replies(self, key: str, timeout_s: float, payload: BaseModel | None):  # noqa: ANN202 (zenoh payloads)
-        """The payloads of a query's good replies; an error reply is logged and skipped."""
-        kwargs: dict[str, Any] = {"timeout": timeout_s}
-        if payload is not None:
-            kwargs["payload"] = payload.model_dump_json()
-        for reply in self.session.get(key, **kwargs):
-            if reply.ok is None:
-                log.debug("query %s: error reply %s", key, reply.err.payload.to_string())
-                continue
-            yield reply.ok.payload
-
     def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
-              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]:
-        out: list[M] = []
-        for body in self._ok_replies(key, timeout_s, payload):
-            msg = _decode(model, key, body.to_bytes(), self.rejected, self._warned, max_bytes)
-            if msg is not None:
-                out.append(msg)
-        return out
+              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]: ...
 
     def query_bytes(self, key: str, *, timeout_s: float = 1.0, payload: BaseModel | None = None,
-                    max_bytes: int | None = None) -> list[bytes]:
-        """Raw replies (e.g. a JPEG); an error reply or one over `max_bytes` is dropped (logged)."""
-        out: list[bytes] = []
-        for body in self._ok_replies(key, timeout_s, payload):
-            if max_bytes is not None and len(body) > max_bytes:
-                _reject(key, "bytes reply", f"reply of {len(body)} bytes is over the limit of {max_bytes}",
-                        self.rejected, self._warned)
-                continue
-            out.append(body.to_bytes())
-        return out
+                    max_bytes: int | None = None) -> list[bytes]: ...
 
     def liveliness_token(self, key: str) -> Handle: ...
 
@@ -307,9 +281,8 @@ class ZenohBus:
 
         return _ZHandle(self.session.declare_queryable(key, on_query))
 
-    def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
-              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]:
-        out: list[M] = []
+    def _ok_replies(self, key: str, timeout_s: float, payload: BaseModel | None):  # noqa: ANN202 (zenoh payloads)
+        """The payloads of a query's good replies; an error reply is logged and skipped."""
         kwargs: dict[str, Any] = {"timeout": timeout_s}
         if payload is not None:
             kwargs["payload"] = payload.model_dump_json()
@@ -317,7 +290,13 @@ class ZenohBus:
             if reply.ok is None:
                 log.debug("query %s: error reply %s", key, reply.err.payload.to_string())
                 continue
-            msg = _decode(model, key, reply.ok.payload.to_bytes(), self.rejected, self._warned, max_bytes)
+            yield reply.ok.payload
+
+    def query(self, key: str, model: type[M], *, timeout_s: float = 1.0,
+              payload: BaseModel | None = None, max_bytes: int | None = None) -> list[M]:
+        out: list[M] = []
+        for body in self._ok_replies(key, timeout_s, payload):
+            msg = _decode(model, key, body.to_bytes(), self.rejected, self._warned, max_bytes)
             if msg is not None:
                 out.append(msg)
         return out
@@ -326,18 +305,12 @@ class ZenohBus:
                     max_bytes: int | None = None) -> list[bytes]:
         """Raw replies (e.g. a JPEG); an error reply or one over `max_bytes` is dropped (logged)."""
         out: list[bytes] = []
-        kwargs: dict[str, Any] = {"timeout": timeout_s}
-        if payload is not None:
-            kwargs["payload"] = payload.model_dump_json()
-        for reply in self.session.get(key, **kwargs):
-            if reply.ok is None:
-                log.debug("query %s: error reply %s", key, reply.err.payload.to_string())
-                continue
-            if max_bytes is not None and len(reply.ok.payload) > max_bytes:
-                _reject(key, "bytes reply", f"reply of {len(reply.ok.payload)} bytes is over the limit of {max_bytes}",
+        for body in self._ok_replies(key, timeout_s, payload):
+            if max_bytes is not None and len(body) > max_bytes:
+                _reject(key, "bytes reply", f"reply of {len(body)} bytes is over the limit of {max_bytes}",
                         self.rejected, self._warned)
                 continue
-            out.append(reply.ok.payload.to_bytes())
+            out.append(body.to_bytes())
         return out
 
     def liveliness_token(self, key: str) -> Handle:

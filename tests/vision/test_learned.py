@@ -28,6 +28,19 @@ def cfg():
     return load_config(BIN_CONFIG)
 
 
+def _true_boxes(truth, C: np.ndarray) -> list[Box]:
+    """The parts' true boxes as the network sees them on the rectified plane z = 0: each top (a
+    rod's axis) pushed out from the camera's foot by its parallax, its size grown with it."""
+    boxes = []
+    for o in truth.objects:
+        h = o.position_table_m[2] / 2 if o.shape == "rod" else o.position_table_m[2]
+        k = C[2] / (C[2] - h)
+        x, y = o.position_table_m[:2]
+        boxes.append(Box(0, 0.9, C[0] + (x - C[0]) * k, C[1] + (y - C[1]) * k, o.length_m * k, o.width_m * k,
+                         o.yaw_table_rad))
+    return boxes
+
+
 # ----------------------------------------------------------------------------- pure
 
 
@@ -141,14 +154,7 @@ def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(
         pose = loc.locate(img)
         assert pose is not None
         sp = EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
-        C = sp.C
-        boxes = []
-        for o in truth.objects:
-            h = o.position_table_m[2] / 2 if o.shape == "rod" else o.position_table_m[2]
-            k = C[2] / (C[2] - h)
-            x, y = o.position_table_m[:2]
-            boxes.append(Box(0, 0.9, C[0] + (x - C[0]) * k, C[1] + (y - C[1]) * k, o.length_m * k, o.width_m * k,
-                             o.yaw_table_rad))
+        boxes = _true_boxes(truth, sp.C)
         for j, o in enumerate(truth.objects):
             if not o.visible:
                 continue
@@ -219,13 +225,7 @@ def test_rods_with_strong_cast_shadows_keep_their_ends_and_sides(cfg, monkeypatc
         if pose is None:  # a marker in the shadow of a low light (the count below holds the test)
             continue
         sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
-        C = sp.C
-        boxes = []
-        for o in truth.objects:
-            k = C[2] / (C[2] - o.position_table_m[2] / 2)
-            x, y = o.position_table_m[:2]
-            boxes.append(Box(0, 0.9, C[0] + (x - C[0]) * k, C[1] + (y - C[1]) * k, o.length_m * k, o.width_m * k,
-                             o.yaw_table_rad))
+        boxes = _true_boxes(truth, sp.C)
         for j, o in enumerate(truth.objects):
             if not o.visible:
                 continue
