@@ -634,11 +634,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         half = 0.5 * (off_hi - off_lo)
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
-        # flat towards one side at least: a shadow may lie shifted across, half on the table
-        across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
-        # noise: a running median of 5 (wrapping at the ends, as np.roll would)
-        across = np.partition(np.lib.stride_tricks.sliding_window_view(np.pad(across, 2, mode="wrap"), 5), 2, axis=1)[:, 2]
-        flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
+        flat = _flat_across(col[0], col[1], col[2], smooth=True)
         dark = shadow_like(col[0], table_bgr) & flat
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
@@ -672,25 +668,45 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1])
 
 
-def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, width: float, z_m: float
-                  ) -> np.ndarray | None:
-    """The table's colour beside a part (the brighter of the two sides' medians, TABLE_BESIDE_M
-    and twice that outside its long sides: a cast shadow darkens one side), for telling its
-    shadow from it; None where the part's own middle is the table's colour darkened (then
-    colour cannot tell its shadow from it). One sampling call: 9 x 2 points a side, and the
-    5 x 3 grid of `EdgeSampler.part_colour`."""
-    u = np.array([math.cos(yaw), math.sin(yaw)])
+def _sides(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, length: float, half_width: float, z_m: float,
+           more: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The median colours beside a part's two long sides (9 places along 80 % of its length,
+    TABLE_BESIDE_M and twice that outside each side), and the colours at `more` points, in one
+    sampling call."""
     v = np.array([-u[1], u[0]])
     a = np.linspace(-0.4, 0.4, 9) * length
-    off = np.array([width / 2 + TABLE_BESIDE_M, width / 2 + 2 * TABLE_BESIDE_M])
-    side = (c + a[:, None, None] * u + off[None, :, None] * v).reshape(-1, 2)
-    other = (c + a[:, None, None] * u - off[None, :, None] * v).reshape(-1, 2)
+    off = np.array([half_width + TABLE_BESIDE_M, half_width + 2 * TABLE_BESIDE_M])
+    pts = [(c + a[:, None, None] * u + sgn * off[None, :, None] * v).reshape(-1, 2) for sgn in (1.0, -1.0)]
+    k = len(pts[0])
+    col = sp.colours(np.concatenate(pts + ([more] if more is not None else [])), z_m)
+    return _med0(col[:k]), _med0(col[k:2 * k]), (col[2 * k:] if more is not None else None)
+
+
+def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, width: float, z_m: float
+                  ) -> np.ndarray | None:
+    """The table's colour beside a part (the brighter of its two sides: a cast shadow darkens
+    one), for telling its shadow from it; None where the part's own middle (the 5 x 3 grid of
+    `EdgeSampler.part_colour`) is the table's colour darkened (then colour cannot tell its
+    shadow from it)."""
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    v = np.array([-u[1], u[0]])
     ga, gb = np.meshgrid(np.linspace(-0.2, 0.2, 5) * length / 2, np.linspace(-0.4, 0.4, 3) * width / 2)
     middle = c + ga.reshape(-1, 1) * u + gb.reshape(-1, 1) * v
-    col = sp.colours(np.concatenate([side, other, middle]), z_m)
-    k = len(side)
-    table = max((_med0(col[:k]), _med0(col[k:2 * k])), key=lambda t: float(t.sum()))
-    return None if shadow_like(_med0(col[2 * k:])[None, :], table)[0] else table
+    side_a, side_b, col = _sides(sp, c, u, length, width / 2, z_m, middle)
+    table = max((side_a, side_b), key=lambda t: float(t.sum()))
+    return None if shadow_like(_med0(col)[None, :], table)[0] else table
+
+
+def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smooth: bool = False) -> np.ndarray:
+    """Per sample, is a rod's top flat across towards one side at least (its middle's colour and
+    one side's at SHADING_AT of the half width agree within SHADING_TOL)? A cylinder is shaded
+    across its width; a shadow (which may lie shifted, half on the table) or the table is not.
+    `smooth`: the differences through a running median of 5 along the samples first (noise;
+    wrapping at the ends)."""
+    across = np.minimum(np.abs(middle - side_a).max(axis=1), np.abs(middle - side_b).max(axis=1))
+    if smooth:
+        across = np.partition(np.lib.stride_tricks.sliding_window_view(np.pad(across, 2, mode="wrap"), 5), 2, axis=1)[:, 2]
+    return across <= SHADING_TOL[0] + SHADING_TOL[1] * middle.max(axis=1)
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
@@ -841,8 +857,7 @@ def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...])
     a = np.linspace(-0.4, 0.4, 25) * out.length_m
     base = np.array([out.x_m, out.y_m]) + a[:, None] * u
     col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r).reshape(3, -1, 3)
-    across = np.minimum(np.abs(col[0] - col[1]).max(axis=1), np.abs(col[0] - col[2]).max(axis=1))
-    flat = across <= SHADING_TOL[0] + SHADING_TOL[1] * col[0].max(axis=1)
+    flat = _flat_across(col[0], col[1], col[2])
     dark = np.zeros(len(a), bool)
     for t in beside:
         dark |= shadow_like(col[0], t) & flat
@@ -857,13 +872,9 @@ def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, 
     for one diameter to each side, and taken where its middle is shaded like a cylinder's."""
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
-    r = out.width_m / 2
-    a = np.linspace(-0.4, 0.4, 9) * out.length_m
     c = np.array([out.x_m, out.y_m])
-    off = np.array([r + TABLE_BESIDE_M, r + 2 * TABLE_BESIDE_M])
-    col = sp.colours(np.concatenate([(c + a[:, None, None] * u + sgn * off[None, :, None] * v).reshape(-1, 2)
-                                     for sgn in (1.0, -1.0)]), r)
-    beside = (_med0(col[:2 * len(a)]), _med0(col[2 * len(a):]))
+    side_a, side_b, _ = _sides(sp, c, u, out.length_m, out.width_m / 2, out.width_m / 2)
+    beside = (side_a, side_b)
     _, dark = _middle_looks(sp, out, beside)
     if dark < SHADOW_MIDDLE:
         return out
@@ -954,21 +965,18 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     out = None
     if shape == "rod":
         out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m)
-        if out is not None and _across(out, cx, cy, box.yaw_rad) > ROD_ACROSS_MAX_M:
-            # the silhouettes moved further off the network's axis than its error: a cast shadow or
-            # a neighbour lying alongside took a side; measured again close to the network's axis
-            again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
-                               windows=ROD_NARROW_WIN_M)
-            out = again if again is not None else out
-        elif out is not None and abs(wrap_half(out.yaw_rad - box.yaw_rad)) > ROD_YAW_MAX_RAD:
-            # turned further than the network's error: a neighbour's parallel edge took a side's end;
-            # measured again close to the network's axis, kept where it agrees along the axis
-            again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
-                               windows=ROD_NARROW_WIN_M)
-            if again is not None and abs((again.x_m - out.x_m) * math.cos(out.yaw_rad)
-                                         + (again.y_m - out.y_m) * math.sin(out.yaw_rad)) <= ROD_ALONG_AGREE_M:
-                out = again
         if out is not None:
+            moved_across = _across(out, cx, cy, box.yaw_rad) > ROD_ACROSS_MAX_M
+            if moved_across or abs(wrap_half(out.yaw_rad - box.yaw_rad)) > ROD_YAW_MAX_RAD:
+                # the silhouettes moved further off the network's axis, or turned further from it,
+                # than its error: a cast shadow or a neighbour lying alongside took a side. Measured
+                # again close to the network's axis; a turned one is kept where the two agree along it
+                again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
+                                   windows=ROD_NARROW_WIN_M)
+                if again is not None and (moved_across or abs((again.x_m - out.x_m) * math.cos(out.yaw_rad)
+                                                               + (again.y_m - out.y_m) * math.sin(out.yaw_rad))
+                                          <= ROD_ALONG_AGREE_M):
+                    out = again
             out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
