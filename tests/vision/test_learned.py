@@ -169,6 +169,52 @@ def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(
     assert max(errs) < 0.0015, [round(e * 1e3, 2) for e in errs]
 
 
+def test_a_rod_whose_sides_barely_stand_out_stays_near_the_networks_centre(cfg, monkeypatch):
+    """Rods of the family whose flanks are shaded to about the table's colour (a white rod on a
+    grey table): their long sides do not tell the extent (`WeakSides`), so the ends are searched
+    only WEAK_SPAN_M around the network's centre; each is measured within 1 mm. Searched over the
+    whole span instead, one is taken tens of mm along its axis."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned import refine as R
+    from agent.vision.workspace import WorkspaceLocator
+
+    loc = WorkspaceLocator(cfg)
+    cases = []
+    for seed, i in ((11, 45), (12, 6), (18, 0), (20, 42)):  # scenes holding such a rod
+        img, truth = render_random(cfg, np.random.default_rng([seed, i]))
+        pose = loc.locate(img)
+        assert pose is not None
+        sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+        boxes = _true_boxes(truth, sp.C)
+        for j, o in enumerate(truth.objects):
+            if not o.visible or o.shape != "rod":
+                continue
+            b, r2 = boxes[j], np.random.default_rng([seed, i, j])
+            along, across = r2.normal(0, 0.002), r2.normal(0, 0.0007)
+            coarse = Box(0, 0.9, b.x_m + along * math.cos(b.yaw_rad) - across * math.sin(b.yaw_rad),
+                         b.y_m + along * math.sin(b.yaw_rad) + across * math.cos(b.yaw_rad),
+                         b.length_m * r2.uniform(0.97, 1.03), b.width_m, b.yaw_rad + r2.normal(0, 0.01))
+            cases.append((sp, coarse, tuple(boxes[:j] + boxes[j + 1:]), o))
+
+    seen = []
+    extent = R._extent
+    monkeypatch.setattr(R, "_extent", lambda *a, **k: seen.append(extent(*a, **k)) or seen[-1])
+
+    def weak_errors() -> list[float]:
+        out = []
+        for sp, coarse, others, o in cases:
+            seen.clear()
+            r = R.refine(sp, coarse, cfg.object(o.label), others)
+            if any(isinstance(x, R.WeakSides) for x in seen):
+                out.append(math.hypot(r.x_m - o.position_table_m[0], r.y_m - o.position_table_m[1]))
+        return out
+
+    near = weak_errors()
+    assert len(near) == 4 and max(near) < 0.001, [round(e * 1e3, 2) for e in near]
+    monkeypatch.setattr(R, "WEAK_SPAN_M", R.END_SPAN_M)
+    assert max(weak_errors()) > 0.01
+
+
 def test_a_long_part_short_of_its_tolerance_against_a_neighbour_is_completed_from_its_free_end():
     from agent.vision.learned.refine import Refined, complete_hidden_end
 

@@ -44,6 +44,8 @@ DS_M = 0.00025  # sample spacing along a line
 WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per iteration (coarse, fine)
 FIRST_WIN_M = 0.004  # a box's first pass and a puck's (the network is within ~2.5 mm on a bar, whose extent is searched after, ~1.5 mm on a puck)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
+WEAK_CONTRAST = 2.5  # a rod's sides standing out from the table by less than this (level ratio) give no extent ...
+WEAK_SPAN_M = 0.008  # ... and its centre moves at most this far along the network's (within ~3.5 mm there)
 EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
 EXTENT_SIDE_M = {"rod": 0.00125, "box": 0.00125}  # half window across a long side, around the fitted line
@@ -459,7 +461,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                       colour_tol=EXTENT_COLOUR_TOL)
         end_win = WIN_M[1]
         moved = False
-        if ext is not None:
+        if isinstance(ext, Extent):
             shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
@@ -558,6 +560,13 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class WeakSides:
+    """The long sides barely stand out from the table along a part's middle (`contrast`: the
+    ratio of their edge levels there and beside it): its extent cannot be told from them."""
+    contrast: float
+
+
+@dataclass(frozen=True)
 class Extent:
     """A long part's extent along its axis from the searched centre (m), and how far a
     table-darkened run between its sides continues past each end (m)."""
@@ -581,7 +590,7 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
-            table_bgr: np.ndarray | None = None) -> Extent | None:
+            table_bgr: np.ndarray | None = None, weak_below: float = 1.0) -> Extent | WeakSides | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -595,7 +604,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     just past each end is returned (`Extent.dark_*`): a shadow, or a dark cap colour cannot tell
     from one, where the end's own edge decides. A rod's sample whose sides only just stand out
     (EXTENT_FAINT) over a middle neither the table's colour nor its shadow, and shaded across,
-    counts half (a light cap on a light table). None when the sides do not stand out from the table."""
+    counts half (a light cap on a light table). `WeakSides` when the sides' edges along the middle
+    are less than `weak_below` times those beside it; None when the sides do not run along any
+    stretch of the part's length."""
     reach = 0.53 * nominal_L + END_SPAN_M
     a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
     n = len(a)
@@ -609,8 +620,8 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     level_in = _med(inside) if len(inside) else 0.0
     k15 = int(0.15 * (len(ev) - 1))
     level_out = float(np.partition(ev, k15)[k15])  # the 15th percentile (the table beside the part)
-    if level_in <= level_out:
-        return None
+    if level_in <= weak_below * level_out:
+        return WeakSides(level_in / max(level_out, 1e-12))
     tau = level_out + EXTENT_LEVEL * (level_in - level_out)
     covered = ev > tau
     middle = np.abs(a) <= 0.25 * nominal_L
@@ -715,6 +726,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
+    weak = False
     shadow_of = _table_beside(sp, np.array([cx, cy]), yaw, length, diameter, diameter / 2)
     for it in range(iterations):
         win = windows[min(it, len(windows) - 1)]
@@ -767,7 +779,10 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         ax_C = float((C[:2] - c) @ u)
         if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
-            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of)
+            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
+                          weak_below=WEAK_CONTRAST)
+            if isinstance(ext, WeakSides):  # a side barely stands out (a white rod on a light table, its
+                weak, ext = True, None      # shaded flank): the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
@@ -779,7 +794,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # both ends together: the length within its tolerance, the centre anywhere within the span
         # (the network's length is its least certain output); each end's evidence at distance a
         # from the current centre: its disc's top (camera's foot inside the end), or top and bottom
-        span = (EXTENT_WIN_M if ext is not None else END_SPAN_M) if it == 0 else WIN_M[-1]
+        span = (EXTENT_WIN_M if ext is not None else WEAK_SPAN_M if weak else END_SPAN_M) if it == 0 else WIN_M[-1]
         # past an end of the extent, its table-darkened run (a shadow, or a dark cap) is searched too,
         # each millimetre of it taken costing a little of that end's best evidence
         half_ext = 0.5 * (ext.plus_m - ext.minus_m) if (it == 0 and ext is not None) else 0.0
