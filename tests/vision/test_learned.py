@@ -215,6 +215,38 @@ def test_a_rod_whose_sides_barely_stand_out_stays_near_the_networks_centre(cfg, 
     assert max(weak_errors()) > 0.01
 
 
+def test_a_rods_end_is_not_taken_at_its_shadows_end(cfg, monkeypatch):
+    """Dark caps whose cast shadow runs on past the end (family scenes): the shadow's far edge,
+    against the lit table, is stronger than the cap's end against the shadow. A candidate end with
+    the table darkened and flat just inside it and the table just past it is a shadow's end
+    (`shadows_end`): with that test each rod is within 1 mm; without it, each is 2 mm or more off."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned import refine as R
+    from agent.vision.workspace import WorkspaceLocator
+
+    loc = WorkspaceLocator(cfg)
+    cases = []
+    for seed, i, label_at in ((14, 17, (0.1247, 0.1175)), (19, 54, (0.1373, 0.0312))):
+        img, truth = render_random(cfg, np.random.default_rng([seed, i]))
+        pose = loc.locate(img)
+        assert pose is not None
+        sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+        boxes = _true_boxes(truth, sp.C)
+        j = min(range(len(truth.objects)), key=lambda j: math.dist(truth.objects[j].position_table_m[:2], label_at))
+        o, b = truth.objects[j], boxes[j]
+        assert o.shape == "rod" and math.dist(o.position_table_m[:2], label_at) < 0.001
+        coarse = Box(0, 0.9, b.x_m, b.y_m, b.length_m * 0.98, b.width_m, b.yaw_rad + 0.005)
+        cases.append((sp, coarse, tuple(boxes[:j] + boxes[j + 1:]), o))
+
+    def errors() -> list[float]:
+        return [math.hypot(r.x_m - o.position_table_m[0], r.y_m - o.position_table_m[1])
+                for sp, coarse, others, o in cases for r in [R.refine(sp, coarse, cfg.object(o.label), others)]]
+
+    assert max(errors()) < 0.001, [round(e * 1e3, 2) for e in errors()]
+    monkeypatch.setattr(R, "shadows_end", lambda inside, a, b, past: np.zeros(len(inside), bool))
+    assert min(errors()) > 0.002, [round(e * 1e3, 2) for e in errors()]
+
+
 def test_a_long_part_short_of_its_tolerance_against_a_neighbour_is_completed_from_its_free_end():
     from agent.vision.learned.refine import Refined, complete_hidden_end
 

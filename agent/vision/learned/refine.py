@@ -76,6 +76,7 @@ SHADOW_MIDDLE = 0.6  # a rod whose middle is this much shadow-like was measured 
 END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
+END_OUT_M = 0.003  # a candidate whose inside is the table this far past it darkened, flat across, is a shadow's end
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -578,14 +579,14 @@ class Extent:
 
 def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
     """Is each colour (n, 3) the table's darkened (a cast shadow: the same colour scaled by
-    SHADOW_K, within SHADOW_TOL)? Colour agnostic: the table is measured beside the part."""
+    SHADOW_K, within SHADOW_TOL)? Colour agnostic: the table is measured beside the part, as one
+    colour (3,) or one per sample (n, 3)."""
     t = np.asarray(table_bgr, np.float64)
-    tt = float(t @ t)
-    if tt < 1.0:
-        return np.zeros(len(bgr), bool)
-    k = (bgr @ t) / tt
-    res = np.abs(bgr - k[:, None] * t[None, :]).max(axis=1)
-    return (k >= SHADOW_K[0]) & (k <= SHADOW_K[1]) & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * float(t.max()))
+    tt = np.sum(t * t, axis=-1)
+    k = np.sum(bgr * t, axis=-1) / np.maximum(tt, 1.0)
+    res = np.abs(bgr - k[..., None] * t).max(axis=-1)
+    return ((tt >= 1.0) & (k >= SHADOW_K[0]) & (k <= SHADOW_K[1])
+            & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=-1)))
 
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
@@ -708,6 +709,14 @@ def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, wid
     return None if shadow_like(_med0(col)[None, :], table)[0] else table
 
 
+def shadows_end(inside: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, past: np.ndarray) -> np.ndarray:
+    """Per candidate end of a rod: is it a cast shadow's end past the rod's (the colours just
+    inside it, on the top line and SHADING_AT of the radius to each side, are the table's just
+    past it darkened, and flat across)? A rod's own end has the rod inside it: its colour, shaded
+    across like a cylinder's."""
+    return shadow_like(inside, past) & _flat_across(inside, side_a, side_b)
+
+
 def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smooth: bool = False) -> np.ndarray:
     """Per sample, is a rod's top flat across towards one side at least (its middle's colour and
     one side's at SHADING_AT of the half width agree within SHADING_TOL)? A cylinder is shaded
@@ -821,8 +830,14 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # at least): the colours just inside a candidate and further in (END_COLOUR_IN_M) agree; a
         # neighbour's edge past the end has the neighbour or the table just inside it
         tip = c + tip_lat * v
-        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip for sign, e in zip((1.0, -1.0), ends_at, strict=True)
-                                for d_in in END_COLOUR_IN_M])
+        # a cast shadow's end past the rod's has the table darkened and flat across just inside it, and
+        # the table just past it: the colours at 1.5 mm inside (also SHADING_AT of the radius to each
+        # side) and END_OUT_M past each candidate
+        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip + f * r * v
+                                for sign, e in zip((1.0, -1.0), ends_at, strict=True)
+                                for d_in, f in ((END_COLOUR_IN_M[0], 0.0), (END_COLOUR_IN_M[1], 0.0),
+                                                (END_COLOUR_IN_M[0], -SHADING_AT), (END_COLOUR_IN_M[0], SHADING_AT),
+                                                (-END_OUT_M, 0.0))])
         # and, past an extent's end with nothing dark beyond it, the rod's colour there
         ref_at = [tip + sign * (half_ext - END_REF_IN_M) * u for sign in (1.0, -1.0)]
         col_in = sp.colours(np.concatenate([inner, np.array(ref_at)]), r)
@@ -833,9 +848,10 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             g = g2[k * nl:(k + 1) * nl].mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
             na = len(a_grid)
-            near_in, far_in = col_in[at:at + na], col_in[at + na:at + 2 * na]
-            at += 2 * na
+            near_in, far_in, side_a, side_b, out = (col_in[at + q * na:at + (q + 1) * na] for q in range(5))
+            at += 5 * na
             off = np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL
+            off |= shadows_end(near_in, side_a, side_b, out)
             if half_ext > 0 and d == 0:
                 off |= np.abs(near_in - col_ref[k]).max(axis=1) > END_COLOUR_TOL
             e = e * np.where(off, 0.2, 1.0)
