@@ -45,7 +45,7 @@ WIN_M = (0.006, 0.0025)  # search window each side of the expected edge, per ite
 FIRST_WIN_M = 0.004  # a box's first pass and a puck's (the network is within ~2.5 mm on a bar, whose extent is searched after, ~1.5 mm on a puck)
 END_SPAN_M = 0.032  # how far a rod's centre may move along its axis (the extent search)
 WEAK_CONTRAST = 2.5  # a rod's sides standing out from the table by less than this (level ratio) give no extent ...
-WEAK_SPAN_M = 0.008  # ... and its centre moves at most this far along the network's (within ~3.5 mm there)
+WEAK_SPAN_M = 0.008  # ... and with no extent its centre moves at most this far along the network's (within ~4.5 mm there)
 EXTENT_STEP_M = 0.001  # spacing of the long sides' samples along a long part's axis
 EXTENT_WIN_M = 0.004  # the end edges are searched this far around the silhouettes' extent
 EXTENT_SIDE_M = {"rod": 0.00125, "box": 0.00125}  # half window across a long side, around the fitted line
@@ -735,7 +735,6 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
-    weak = False
     shadow_of = _table_beside(sp, np.array([cx, cy]), yaw, length, diameter, diameter / 2)
     for it in range(iterations):
         win = windows[min(it, len(windows) - 1)]
@@ -790,8 +789,8 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
             ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
                           weak_below=WEAK_CONTRAST)
-            if isinstance(ext, WeakSides):  # a side barely stands out (a white rod on a light table, its
-                weak, ext = True, None      # shaded flank): the ends are searched near the network's centre
+            if isinstance(ext, WeakSides):  # a side barely stands out (a white rod's shaded flank on a grey
+                ext = None                  # table): the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
@@ -803,7 +802,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # both ends together: the length within its tolerance, the centre anywhere within the span
         # (the network's length is its least certain output); each end's evidence at distance a
         # from the current centre: its disc's top (camera's foot inside the end), or top and bottom
-        span = (EXTENT_WIN_M if ext is not None else WEAK_SPAN_M if weak else END_SPAN_M) if it == 0 else WIN_M[-1]
+        span = (EXTENT_WIN_M if ext is not None else WEAK_SPAN_M) if it == 0 else WIN_M[-1]
         # past an end of the extent, its table-darkened run (a shadow, or a dark cap) is searched too,
         # each millimetre of it taken costing a little of that end's best evidence
         half_ext = 0.5 * (ext.plus_m - ext.minus_m) if (it == 0 and ext is not None) else 0.0
