@@ -69,6 +69,8 @@ FAINT_WEIGHT = 0.5  # ... count this much in its extent (a light cap on a light 
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of its colour (ambient and what it lets by)
 SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
+FILL_WEIGHT = 2.0  # a rod's silhouette pair loses this share of its line's best evidence per share of table inside it
+TABLE_TOL = (10.0, 0.04)  # a colour within this of the table's is the table (grey levels + share of its brightest channel)
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
 TABLE_BESIDE_M = 0.004  # the table's colour is read this far (and twice this) outside each long side
@@ -248,14 +250,17 @@ def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
-                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1, size_bias: float = 0.0
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1, size_bias: float = 0.0,
+                between=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Opposite edges together: line i of side a and line i of side b (outward offsets e_a, e_b
     from the current estimate) are e_a = m_i + h, e_b = −m_i + h, with one size change h in
     [h_lo, h_hi] for all lines (the part's size is known within its tolerance) and a shift m_i per
     line. The weaker edge of a pair is held by the stronger one and the size. `size_bias` favours
     the larger sizes of the range (a rod's silhouette is its outermost edge; its shading and
-    highlight make edges inside). Returns (e_a, e_b, strength_a, strength_b)."""
+    highlight make edges inside). `between(e_a, e_b)` (offsets (nh, nm) -> (n, nh, nm)): the share
+    of a pair's interior that is the table or its shadow, which costs the pair FILL_WEIGHT times that share of the
+    line's best evidence (a highlight and a neighbour's edge can pair across the table).
+    Returns (e_a, e_b, strength_a, strength_b)."""
     de = DS_M / 2
     M = int(round(win / de))
     H0, H1 = int(math.floor(h_lo / de)), int(math.ceil(h_hi / de))
@@ -276,6 +281,8 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
     tot = Sa[:, ia] + Sb[:, ib]  # (n, nh, nm)
     top = tot.max(axis=(1, 2))
     tot = tot - prior_weight * top[:, None, None] * (np.abs(km) / max(M, 1))[None, None, :]
+    if between is not None:
+        tot = tot - FILL_WEIGHT * top[:, None, None] * between(e[ia], e[ib])
     if size_bias:
         tot = tot + size_bias * top[:, None, None] * ((kh - kh.min()) / max(int(kh.max() - kh.min()), 1))[None, :, None]
     best_m = tot.max(axis=2)  # (n, nh)
@@ -524,6 +531,27 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
 # ----------------------------------------------------------------------------- rod
 
 
+def _table_between(sp: EdgeSampler, base: np.ndarray, v: np.ndarray, s_lo: float, s_hi: float, reach: float,
+                   z_m: float, table_bgr: np.ndarray):
+    """For a rod's silhouette pairs: a function of the outward offsets (e_a at s_hi, e_b at s_lo)
+    giving, per line through `base`, the share of the samples between the pair that are the table's
+    colour or its shadow (one across profile per line, `reach` past each side line)."""
+    t = np.arange(s_lo - reach, s_hi + reach + DS_M / 2, DS_M)
+    col = sp.colours(base[:, None, :] + t[None, :, None] * v[None, None, :], z_m)
+    flat = col.reshape(-1, 3)
+    bad = (table_like(flat, table_bgr) | shadow_like(flat, table_bgr)).reshape(col.shape[:2])
+    cum = np.concatenate([np.zeros((len(base), 1)), np.cumsum(bad, axis=1)], axis=1)
+
+    def share(e_a: np.ndarray, e_b: np.ndarray) -> np.ndarray:
+        k_lo = np.clip(np.ceil((s_lo - e_b - t[0]) / DS_M).astype(int), 0, len(t))
+        k_hi = np.clip(np.floor((s_hi + e_a - t[0]) / DS_M).astype(int) + 1, 0, len(t))
+        k_hi = np.maximum(k_hi, k_lo)
+        count = cum[:, k_hi.ravel()] - cum[:, k_lo.ravel()]
+        return (count / np.maximum(k_hi - k_lo, 1).ravel()[None, :]).reshape(len(base), *e_a.shape)
+
+    return share
+
+
 def _rod_silhouette_offsets(r: float, a: float, b: float) -> tuple[float, float]:
     """The two silhouette lines' offsets on the axis plane, for a camera at lateral offset a and height
     b above the axis (cross-section): roots of s²(b² − r²) + 2 a r² s − r²(a² + b²) = 0."""
@@ -575,6 +603,12 @@ class Extent:
     minus_m: float
     dark_plus_m: float = 0.0
     dark_minus_m: float = 0.0
+
+
+def table_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
+    """Is each colour (n, 3) the table's (within TABLE_TOL: its texture and the image noise)?"""
+    t = np.asarray(table_bgr, np.float64)
+    return np.abs(bgr - t).max(axis=-1) <= TABLE_TOL[0] + TABLE_TOL[1] * float(t.max())
 
 
 def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
@@ -758,7 +792,9 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                         np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r,
                         shadow_of=shadow_of)
         zero = np.zeros(m)
-        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=ROD_SIZE_BIAS)
+        between = None if shadow_of is None else _table_between(sp, base, v, s_lo, s_hi, float(s[-1]), r, shadow_of)
+        e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=ROD_SIZE_BIAS,
+                                               between=between)
         ok = _strong(st_hi) & _strong(st_lo)
         if ok.sum() < 4:
             return None
@@ -876,11 +912,11 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     return Refined(cx, cy, diameter, wrap_half(yaw), float(length), float(diameter), rms, True)
 
 
-def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...]) -> tuple[float, float]:
+def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...]) -> tuple[float, float, float]:
     """The shares of a rod's middle line (25 samples over 80 % of its length, on its axis plane)
     that are flat across (a cylinder's top is shaded across its width; a shadow or the table is
-    not), and that look like a cast shadow besides (flat, and the colour of either side's
-    surroundings darkened)."""
+    not), that look like a cast shadow besides (flat, and the colour of either side's
+    surroundings darkened), and that are the colour of either side's surroundings."""
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
     r = out.width_m / 2
@@ -889,9 +925,11 @@ def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...])
     col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r).reshape(3, -1, 3)
     flat = _flat_across(col[0], col[1], col[2])
     dark = np.zeros(len(a), bool)
+    table = np.zeros(len(a), bool)
     for t in beside:
         dark |= shadow_like(col[0], t) & flat
-    return float(flat.mean()), float(dark.mean())
+        table |= table_like(col[0], t)
+    return float(flat.mean()), float(dark.mean()), float(table.mean())
 
 
 def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, cy: float, yaw: float,
@@ -899,13 +937,14 @@ def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, 
     """A rod measured on its own cast shadow lying alongside (the shadow's edges run along the
     sides too, and the network's box (cx, cy, yaw, width) can sit across rod and shadow): where
     the measured middle is the surroundings' colour darkened and flat across, the rod is looked
-    for one diameter to each side, and taken where its middle is shaded like a cylinder's."""
+    for one diameter to each side, and taken where its middle is shaded like a cylinder's (and is
+    not the table's colour: a line half on the rod's flank is not flat across either)."""
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
     c = np.array([out.x_m, out.y_m])
     side_a, side_b, _ = _sides(sp, c, u, out.length_m, out.width_m / 2, out.width_m / 2)
     beside = (side_a, side_b)
-    _, dark = _middle_looks(sp, out, beside)
+    _, dark, _ = _middle_looks(sp, out, beside)
     if dark < SHADOW_MIDDLE:
         return out
     best = None
@@ -915,8 +954,8 @@ def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, 
                           spec.width_m)
         if cand is None or _across(cand, cx, cy, yaw) > 0.5 * max(width, 0.005) + 0.006:
             continue
-        flat, _ = _middle_looks(sp, cand, beside)
-        if flat < 1 - SHADOW_MIDDLE and (best is None or flat < best[0]):
+        flat, _, table = _middle_looks(sp, cand, beside)
+        if flat < 1 - SHADOW_MIDDLE and table < 1 - SHADOW_MIDDLE and (best is None or flat < best[0]):
             best = (flat, cand)
     return out if best is None else best[1]
 
