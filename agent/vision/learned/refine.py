@@ -616,11 +616,18 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
     SHADOW_K, within SHADOW_TOL)? Colour agnostic: the table is measured beside the part, as one
     colour (3,) or one per sample (n, 3)."""
     t = np.asarray(table_bgr, np.float64)
-    tt = np.sum(t * t, axis=-1)
-    k = np.sum(bgr * t, axis=-1) / np.maximum(tt, 1.0)
-    res = np.abs(bgr - k[..., None] * t).max(axis=-1)
+    if t.ndim == 1:
+        tt = float(t @ t)
+        if tt < 1.0:
+            return np.zeros(len(bgr), bool)
+        k = (bgr @ t) / tt
+        res = np.abs(bgr - k[:, None] * t).max(axis=1)
+        return (k >= SHADOW_K[0]) & (k <= SHADOW_K[1]) & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * float(t.max()))
+    tt = np.einsum("ij,ij->i", t, t)
+    k = np.einsum("ij,ij->i", bgr, t) / np.maximum(tt, 1.0)
+    res = np.abs(bgr - k[:, None] * t).max(axis=1)
     return ((tt >= 1.0) & (k >= SHADOW_K[0]) & (k <= SHADOW_K[1])
-            & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=-1)))
+            & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=1)))
 
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
@@ -792,7 +799,9 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                         np.concatenate([np.repeat(v[None], m, 0), np.repeat(-v[None], m, 0)]), s, r,
                         shadow_of=shadow_of)
         zero = np.zeros(m)
-        between = None if shadow_of is None else _table_between(sp, base, v, s_lo, s_hi, float(s[-1]), r, shadow_of)
+        between = None  # the first pass's pairs have their inside checked (the next one's windows stay near them)
+        if it == 0 and shadow_of is not None:
+            between = _table_between(sp, base, v, s_lo, s_hi, float(s[-1]), r, shadow_of)
         e_hi, e_lo, st_hi, st_lo = _pick_pairs(g[:m], g[m:], s, zero, zero, win, h_lo, h_hi, size_bias=ROD_SIZE_BIAS,
                                                between=between)
         ok = _strong(st_hi) & _strong(st_lo)
