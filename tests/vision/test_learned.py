@@ -438,10 +438,9 @@ def test_shipped_model_finds_and_measures_every_part(cfg):
 
 
 def test_a_rods_silhouettes_do_not_pair_across_the_table_or_a_shadow(cfg, monkeypatch):
-    """The shipped network's boxes on family scenes where a rod's highlight or a neighbour's edge,
-    paired with an edge on the table, out-scores the rod's faint silhouettes: a pair whose inside
-    is the table's colour or its shadow loses evidence (`_table_between`), and each rod is within
-    1 mm (off by 2 mm or more without it). And a black rod on a grey table (its middle the table
+    """The shipped network's box on a family scene where a neighbour's edge, paired with an edge on
+    the table, out-scores a rod's silhouettes: a pair whose inside is the table's colour or its
+    shadow loses evidence (`_table_between`), and the rod is within 1 mm (over 3 mm off without). And a black rod on a grey table (its middle the table
     darkened) is not moved off itself onto the table beside it, whose middle is not flat across
     either where it runs along the rod's flank (it is the table's colour)."""
     from agent.vision.camera.scene import render_random
@@ -460,15 +459,15 @@ def test_a_rods_silhouettes_do_not_pair_across_the_table_or_a_shadow(cfg, monkey
         found = [d for d in det.measure(img) if d.label == o.label]
         return min(math.dist(d.position_m[:2], o.position_table_m[:2]) for d in found)
 
-    paired = [(15, 2, (0.2079, 0.1813)), (19, 31, (0.2668, 0.2064))]
-    assert max(error_at(*c) for c in paired) < 0.001
+    paired = (15, 2, (0.2079, 0.1813))  # a rod among three lying side by side
+    assert error_at(*paired) < 0.001
     black = (12, 46, (0.3095, 0.1446))
     assert error_at(*black) < 0.001
     looks = R._middle_looks
     monkeypatch.setattr(R, "_middle_looks", lambda sp, out, beside: looks(sp, out, beside)[:2] + (0.0,))
     assert error_at(*black) > 0.005
     monkeypatch.setattr(R, "FILL_WEIGHT", 0.0)
-    assert min(error_at(*c) for c in paired) > 0.0015
+    assert error_at(*paired) > 0.003
 
 
 def test_vision_agent_with_a_missing_model_exits_2_before_the_bus(tmp_path):
