@@ -461,13 +461,37 @@ def test_a_rods_silhouettes_do_not_pair_across_the_table_or_a_shadow(cfg, monkey
 
     paired = (15, 2, (0.2079, 0.1813))  # a rod among three lying side by side
     assert error_at(*paired) < 0.001
-    black = (12, 46, (0.3095, 0.1446))
-    assert error_at(*black) < 0.001
-    looks = R._middle_looks
-    monkeypatch.setattr(R, "_middle_looks", lambda sp, out, beside: looks(sp, out, beside)[:2] + (0.0,))
-    assert error_at(*black) > 0.005
     monkeypatch.setattr(R, "FILL_WEIGHT", 0.0)
     assert error_at(*paired) > 0.003
+
+
+def test_a_black_rod_is_not_moved_off_itself_onto_the_table_beside_it(cfg, monkeypatch):
+    """A black rod on a grey table: its middle is the table darkened and flat, like a shadow, so it
+    is looked for one diameter aside (`_off_the_shadow`). A measurement there that runs along the
+    rod's flank is not flat across either, but its middle is the table's colour: not taken (and
+    taken if that colour test is switched off)."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned import refine as R
+    from agent.vision.workspace import WorkspaceLocator
+
+    img, truth = render_random(cfg, np.random.default_rng([12, 46]))  # such a rod
+    pose = WorkspaceLocator(cfg).locate(img)
+    sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+    o = min(truth.objects, key=lambda o: math.dist(o.position_table_m[:2], (0.3095, 0.1446)))
+    spec = cfg.object(o.label)
+    on = R.Refined(o.position_table_m[0], o.position_table_m[1], o.width_m, o.yaw_table_rad, o.length_m, o.width_m,
+                   0.0, True)
+    v = np.array([-math.sin(o.yaw_table_rad), math.cos(o.yaw_table_rad)])
+
+    def aside(sp_, cx, cy, yaw, *args, **kw):  # the measurement one diameter aside: along the flank
+        p = np.array([on.x_m, on.y_m]) + 0.75 * np.sign((np.array([cx, cy]) - [on.x_m, on.y_m]) @ v) * on.width_m * v
+        return R.Refined(float(p[0]), float(p[1]), on.z_m, on.yaw_rad, on.length_m, on.width_m, 0.0, True)
+
+    monkeypatch.setattr(R, "refine_rod", aside)
+    assert R._off_the_shadow(sp, on, spec, on.x_m, on.y_m, on.yaw_rad, on.width_m) is on
+    looks = R._middle_looks
+    monkeypatch.setattr(R, "_middle_looks", lambda sp_, out, beside: looks(sp_, out, beside)[:2] + (0.0,))
+    assert R._off_the_shadow(sp, on, spec, on.x_m, on.y_m, on.yaw_rad, on.width_m) is not on
 
 
 def test_vision_agent_with_a_missing_model_exits_2_before_the_bus(tmp_path):
