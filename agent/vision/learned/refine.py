@@ -877,27 +877,25 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # a cast shadow's end past the rod's has the table darkened and flat across just inside it, and
         # the table just past it: the colours at 1.5 mm inside (also SHADING_AT of the radius to each
         # side) and END_OUT_M past each candidate
-        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip + f * r * v
-                                for sign, e in zip((1.0, -1.0), ends_at, strict=True)
-                                for d_in, f in ((END_COLOUR_IN_M[0], 0.0), (END_COLOUR_IN_M[1], 0.0),
-                                                (END_COLOUR_IN_M[0], -SHADING_AT), (END_COLOUR_IN_M[0], SHADING_AT),
-                                                (-END_OUT_M, 0.0))])
+        blocks = ((END_COLOUR_IN_M[0], 0.0), (END_COLOUR_IN_M[1], 0.0), (END_COLOUR_IN_M[0], -SHADING_AT),
+                  (END_COLOUR_IN_M[0], SHADING_AT), (-END_OUT_M, 0.0))
+        inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip + f * r * v for d_in, f in blocks
+                                for sign, e in zip((1.0, -1.0), ends_at, strict=True)])
         # and, past an extent's end with nothing dark beyond it, the rod's colour there
         ref_at = [tip + sign * (half_ext - END_REF_IN_M) * u for sign in (1.0, -1.0)]
         col_in = sp.colours(np.concatenate([inner, np.array(ref_at)]), r)
         col_ref, col_in = col_in[-2:], col_in[:-2]
+        n_all = len(grids[0]) + len(grids[1])  # both ends' candidates, block by block
+        near_in, far_in, side_a, side_b, past = (col_in[q * n_all:(q + 1) * n_all] for q in range(5))
+        off_all = (np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL) | shadows_end(near_in, side_a, side_b, past)
         ev = []
-        at = 0
         for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark, strict=True)):
             g = g2[k * nl:(k + 1) * nl].mean(axis=0)
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
-            na = len(a_grid)
-            near_in, far_in, side_a, side_b, out = (col_in[at + q * na:at + (q + 1) * na] for q in range(5))
-            at += 5 * na
-            off = np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL
-            off |= shadows_end(near_in, side_a, side_b, out)
+            at = 0 if k == 0 else len(grids[0])
+            off = off_all[at:at + len(a_grid)]
             if half_ext > 0 and d == 0:
-                off |= np.abs(near_in - col_ref[k]).max(axis=1) > END_COLOUR_TOL
+                off = off | (np.abs(near_in[at:at + len(a_grid)] - col_ref[k]).max(axis=1) > END_COLOUR_TOL)
             e = e * np.where(off, 0.2, 1.0)
             if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
                 e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
