@@ -170,8 +170,7 @@ def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(
 
 
 def test_a_rod_whose_sides_barely_stand_out_stays_near_the_networks_centre(cfg, monkeypatch):
-    """Rods of the family whose flanks are shaded to about the table's colour (a white rod on a
-    grey table): their long sides do not tell the extent (`WeakSides`), so the ends are searched
+    """Rods of the family whose flanks are shaded to about the table's colour: their long sides do not tell the extent (`WeakSides`), so the ends are searched
     only WEAK_SPAN_M around the network's centre; each is measured within 1 mm. Searched over the
     whole span instead, one is taken tens of mm along its axis."""
     from agent.vision.camera.scene import render_random
@@ -440,9 +439,7 @@ def test_shipped_model_finds_and_measures_every_part(cfg):
 def test_a_rods_silhouettes_do_not_pair_across_the_table_or_a_shadow(cfg, monkeypatch):
     """The shipped network's box on a family scene where a neighbour's edge, paired with an edge on
     the table, out-scores a rod's silhouettes: a pair whose inside is the table's colour or its
-    shadow loses evidence (`_table_between`), and the rod is within 1 mm (over 3 mm off without). And a black rod on a grey table (its middle the table
-    darkened) is not moved off itself onto the table beside it, whose middle is not flat across
-    either where it runs along the rod's flank (it is the table's colour)."""
+    shadow loses evidence (`_table_between`), and the rod is within 1 mm (over 3 mm off without)."""
     from agent.vision.camera.scene import render_random
     from agent.vision.learned import refine as R
     from agent.vision.learned.detector import LearnedDetector

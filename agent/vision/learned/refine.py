@@ -31,6 +31,7 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -69,7 +70,7 @@ FAINT_WEIGHT = 0.5  # ... count this much in its extent (a light cap on a light 
 EXTENT_LEVEL = 0.2  # a silhouette sample counts as the rod above this fraction from the table's level to the rod's
 SHADOW_K = (0.28, 0.95)  # a cast shadow is the table darkened to this share of its colour (ambient and what it lets by)
 SHADOW_TOL = (6.0, 0.06)  # ... within this of the darkened table colour (grey levels + share of the brightest channel)
-FILL_WEIGHT = 2.0  # a rod's silhouette pair loses this share of its line's best evidence per share of table inside it
+FILL_WEIGHT = 2.0  # a rod's silhouette pair loses this share of its line's best evidence per share of table or shadow inside it
 TABLE_TOL = (10.0, 0.04)  # a colour within this of the table's is the table (grey levels + share of its brightest channel)
 SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the extent's sum (bare table: -1, part: +1)
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
@@ -251,15 +252,17 @@ def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
                 win: float, h_lo: float, h_hi: float, prior_weight: float = 0.1, size_bias: float = 0.0,
-                between=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                between: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Opposite edges together: line i of side a and line i of side b (outward offsets e_a, e_b
     from the current estimate) are e_a = m_i + h, e_b = −m_i + h, with one size change h in
     [h_lo, h_hi] for all lines (the part's size is known within its tolerance) and a shift m_i per
     line. The weaker edge of a pair is held by the stronger one and the size. `size_bias` favours
     the larger sizes of the range (a rod's silhouette is its outermost edge; its shading and
     highlight make edges inside). `between(e_a, e_b)` (offsets (nh, nm) -> (n, nh, nm)): the share
-    of a pair's interior that is the table or its shadow, which costs the pair FILL_WEIGHT times that share of the
-    line's best evidence (a highlight and a neighbour's edge can pair across the table).
+    of a pair's interior that is the table or its shadow, which costs the pair FILL_WEIGHT times
+    that share of the line's best evidence (a highlight and a neighbour's edge can pair across the
+    table).
     Returns (e_a, e_b, strength_a, strength_b)."""
     de = DS_M / 2
     M = int(round(win / de))
@@ -532,7 +535,7 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
 
 
 def _table_between(sp: EdgeSampler, base: np.ndarray, v: np.ndarray, s_lo: float, s_hi: float, reach: float,
-                   z_m: float, table_bgr: np.ndarray):
+                   z_m: float, table_bgr: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """For a rod's silhouette pairs: a function of the outward offsets (e_a at s_hi, e_b at s_lo)
     giving, per line through `base`, the share of the samples between the pair that are the table's
     colour or its shadow (one across profile per line, `reach` past each side line)."""
