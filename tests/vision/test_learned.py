@@ -170,9 +170,10 @@ def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(
 
 
 def test_a_rod_whose_sides_barely_stand_out_stays_near_the_networks_centre(cfg, monkeypatch):
-    """Rods of the family whose flanks are shaded to about the table's colour: their long sides do not tell the extent (`WeakSides`), so the ends are searched
-    only WEAK_SPAN_M around the network's centre; each is measured within 1 mm. Searched over the
-    whole span instead, one is taken tens of mm along its axis."""
+    """Rods of the family whose flanks are shaded to about the table's colour: their long sides
+    give no extent (`_extent` returns None), so the ends are searched only WEAK_SPAN_M around the
+    network's centre; each such rod is measured within 1 mm. Searched over the whole span
+    instead, one is taken tens of mm along its axis."""
     from agent.vision.camera.scene import render_random
     from agent.vision.learned import refine as R
     from agent.vision.workspace import WorkspaceLocator
@@ -204,7 +205,7 @@ def test_a_rod_whose_sides_barely_stand_out_stays_near_the_networks_centre(cfg, 
         for sp, coarse, others, o in cases:
             seen.clear()
             r = R.refine(sp, coarse, cfg.object(o.label), others)
-            if any(isinstance(x, R.WeakSides) for x in seen):
+            if any(x is None for x in seen):
                 out.append(math.hypot(r.x_m - o.position_table_m[0], r.y_m - o.position_table_m[1]))
         return out
 

@@ -139,9 +139,13 @@ class EdgeSampler:
                     ) -> np.ndarray:
         """The median colour of a part's top around its centre (a 5 x 3 grid over a fifth of its
         length and two fifths of its width: on the part even when the centre is well off)."""
+        return _med0(self.colours(self.middle_points(c, u, v, half_l, half_w), z_m))
+
+    @staticmethod
+    def middle_points(c: np.ndarray, u: np.ndarray, v: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
+        """The 5 x 3 grid (15, 2) of `part_colour` around a part's centre."""
         a, b = np.meshgrid(np.linspace(-0.2, 0.2, 5) * half_l, np.linspace(-0.4, 0.4, 3) * half_w)
-        pts = c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
-        return _med0(self.colours(pts, z_m))
+        return c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
 
     def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
         """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
@@ -399,19 +403,22 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
     init = [(0.0, 0.0), (0.0, 0.0)]  # per direction (u, v): centre shift, half-size change
     dirs = ((u, length / 2, v, width / 2, 6, nominal[0] / 2, win_ends),
             (v, width / 2, u, length / 2, 12, nominal[1] / 2, win_sides))
-    lines = []  # both directions' lines sampled in one call, on one grid of offsets
-    for n, half, tang, half_t, m, _nom_half, _win in dirs:
+    # both directions' lines (m each side, pointing out) sampled in one call, on one grid of offsets
+    lines, origins, normals, reach = [], [], [], 0.0
+    for n, half, tang, half_t, m, _nom_half, win in dirs:
         a = np.linspace(-0.75, 0.75, m) * half_t
         Oa = c + n * half + a[:, None] * tang
         Ob = c - n * half + a[:, None] * tang
-        lines.append((Oa, Ob, np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0), np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)))
-    reach = max(win + float(max(da.max(), db.max())) for (*_, win), (_, _, da, db) in zip(dirs, lines, strict=True))
+        da, db = np.maximum((C[:2] - Oa) @ n * t_m / Hc, 0.0), np.maximum((C[:2] - Ob) @ -n * t_m / Hc, 0.0)
+        lines.append((Oa, Ob, da, db))
+        origins += [Oa, Ob]
+        normals += [np.repeat(n[None], m, 0), np.repeat(-n[None], m, 0)]
+        reach = max(reach, win + float(max(da.max(), db.max())))
     s = np.arange(-max(win_ends, win_sides) - 0.003, reach + 0.003 + DS_M / 2, DS_M)
-    g_all = sp.gradient(np.concatenate([np.concatenate([Oa, Ob]) for Oa, Ob, _, _ in lines]),
-                        np.concatenate([np.repeat(d[0][None], 2 * d[4], 0) * np.repeat([1.0, -1.0], d[4])[:, None] for d in dirs]),
-                        s, t_m, inside_bgr=top_bgr)
+    g_all = sp.gradient(np.concatenate(origins), np.concatenate(normals), s, t_m, inside_bgr=top_bgr)
+    first = 0
     for k, ((n, half, _tang, _half_t, m, nom_half, win), (Oa, Ob, da, db)) in enumerate(zip(dirs, lines, strict=True)):
-        g = g_all[:2 * m] if k == 0 else g_all[2 * dirs[0][4]:]
+        g, first = g_all[first:first + 2 * m], first + 2 * m
         ea, eb, sa, sb = _pick_pairs(g[:m], g[m:], s, da, db, win, nom_half * 0.94 - half, nom_half * 1.06 - half)
         oka, okb = _strong(sa), _strong(sb)
         if oka.any() and okb.any():  # start the fit from the picks (centre and size along n)
@@ -472,7 +479,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                       colour_tol=EXTENT_COLOUR_TOL)
         end_win = WIN_M[1]
         moved = False
-        if isinstance(ext, Extent):
+        if ext is not None:
             shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
             if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
@@ -492,8 +499,8 @@ def refine_puck(sp: EdgeSampler, cx: float, cy: float, radius: float, t_m: float
     phi = np.arange(n_angles) * (2 * math.pi / n_angles)
     nrm = np.stack([np.cos(phi), np.sin(phi)], axis=1)
     rms = 0.0
+    win = FIRST_WIN_M  # the network is within ~1.5 mm on a puck
     for _it in range(iterations):
-        win = FIRST_WIN_M  # the network is within ~1.5 mm on a puck
         c = np.array([cx, cy])
         edge = c + radius * nrm
         # the bottom rim seen on the top's plane: centre shifted towards the foot, radius shrunk
@@ -592,13 +599,6 @@ def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class WeakSides:
-    """The long sides barely stand out from the table along a part's middle (`contrast`: the
-    ratio of their edge levels there and beside it): its extent cannot be told from them."""
-    contrast: float
-
-
-@dataclass(frozen=True)
 class Extent:
     """A long part's extent along its axis from the searched centre (m), and how far a
     table-darkened run between its sides continues past each end (m)."""
@@ -635,7 +635,7 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
-            table_bgr: np.ndarray | None = None, weak_below: float = 1.0) -> Extent | WeakSides | None:
+            table_bgr: np.ndarray | None = None, weak_below: float = 1.0) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -649,9 +649,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     just past each end is returned (`Extent.dark_*`): a shadow, or a dark cap colour cannot tell
     from one, where the end's own edge decides. A rod's sample whose sides only just stand out
     (EXTENT_FAINT) over a middle neither the table's colour nor its shadow, and shaded across,
-    counts half (a light cap on a light table). `WeakSides` when the sides' edges along the middle
-    are less than `weak_below` times those beside it; None when the sides do not run along any
-    stretch of the part's length."""
+    counts half (a light cap on a light table). None when the sides' edges along the middle are
+    less than `weak_below` times those beside it (they barely stand out: a white rod's shaded flank
+    on a grey table), or when they do not run along any stretch of the part's length."""
     reach = 0.53 * nominal_L + END_SPAN_M
     a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
     n = len(a)
@@ -666,7 +666,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     k15 = int(0.15 * (len(ev) - 1))
     level_out = float(np.partition(ev, k15)[k15])  # the 15th percentile (the table beside the part)
     if level_in <= weak_below * level_out:
-        return WeakSides(level_in / max(level_out, 1e-12))
+        return None
     tau = level_out + EXTENT_LEVEL * (level_in - level_out)
     covered = ev > tau
     middle = np.abs(a) <= 0.25 * nominal_L
@@ -746,8 +746,7 @@ def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, wid
     shadow from it)."""
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
-    ga, gb = np.meshgrid(np.linspace(-0.2, 0.2, 5) * length / 2, np.linspace(-0.4, 0.4, 3) * width / 2)
-    middle = c + ga.reshape(-1, 1) * u + gb.reshape(-1, 1) * v
+    middle = EdgeSampler.middle_points(c, u, v, length / 2, width / 2)
     side_a, side_b, col = _sides(sp, c, u, length, width / 2, z_m, middle)
     table = max((side_a, side_b), key=lambda t: float(t.sum()))
     return None if shadow_like(_med0(col)[None, :], table)[0] else table
@@ -836,9 +835,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
             ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
-                          weak_below=WEAK_CONTRAST)
-            if isinstance(ext, WeakSides):  # a side barely stands out (a white rod's shaded flank on a grey
-                ext = None                  # table): the ends are searched near the network's centre
+                          weak_below=WEAK_CONTRAST)  # with none, the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
