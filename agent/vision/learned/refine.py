@@ -633,6 +633,24 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
             & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=1)))
 
 
+def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: int = 2) -> np.ndarray:
+    """A rod's extent samples that are a cast shadow: the table's colour darkened (`shadow`) and
+    flat across, and, beside a run of at least `core_n` such samples, up to `grow_n` more that are
+    only darkened (at a shadow's edges, where its sides fall off onto the table, it is not flat)."""
+    dark = shadow & flat
+    n = len(dark)
+    if n == 0 or not dark.any():
+        return dark
+    run = np.cumsum(np.r_[dark[0], dark[1:] & ~dark[:-1]]) * dark  # run number per sample, 0 outside
+    sizes = np.bincount(run)
+    core = dark & (sizes[run] >= core_n)
+    grown = core.copy()
+    for k in range(1, grow_n + 1):
+        grown[k:] |= core[:-k]
+        grown[:-k] |= core[k:]
+    return dark | (grown & shadow)
+
+
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
             table_bgr: np.ndarray | None = None, weak_below: float = 1.0) -> Extent | None:
@@ -691,7 +709,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         flat = _flat_across(col[0], col[1], col[2], smooth=True)
-        dark = shadow_like(col[0], table_bgr) & flat
+        dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
