@@ -488,7 +488,7 @@ def test_a_black_rod_is_not_moved_off_itself_onto_the_table_beside_it(cfg, monke
     monkeypatch.setattr(R, "refine_rod", aside)
     assert R._off_the_shadow(sp, on, spec, on.x_m, on.y_m, on.yaw_rad, on.width_m) is on
     looks = R._middle_looks
-    monkeypatch.setattr(R, "_middle_looks", lambda sp_, out, beside: looks(sp_, out, beside)[:2] + (0.0,))
+    monkeypatch.setattr(R, "_middle_looks", lambda sp_, out, beside: looks(sp_, out, beside)._replace(table=0.0))
     assert R._off_the_shadow(sp, on, spec, on.x_m, on.y_m, on.yaw_rad, on.width_m) is not on
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -76,6 +77,10 @@ SHADOW_WEIGHT = -0.25  # a table-darkened sample between the sides, in the exten
 DARK_COST_PER_M = 20.0  # an end taken this far into a table-darkened run loses this share of the best evidence per metre
 TABLE_BESIDE_M = 0.004  # the table's colour is read this far (and twice this) outside each long side
 SHADOW_MIDDLE = 0.6  # a rod whose middle is this much shadow-like was measured on its shadow
+HALF_SHADOW_MIDDLE = 0.5  # ... or, this much darkened with one side's line darkened too, half on it
+HALF_SHADOW_GAIN = 0.3  # ... and is taken aside where the table and its shadow cover this share less of it
+OFF_SHADOW_STEPS = (0.5, 1.0)  # ... looked for these many diameters aside
+OFF_SHADOW_GAIN = 0.1  # (on the shadow: half a diameter aside is taken where the bare share is this much less)
 END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agrees with this far inside ...
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
@@ -937,51 +942,89 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     return Refined(cx, cy, diameter, wrap_half(yaw), float(length), float(diameter), rms, True)
 
 
-def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...]) -> tuple[float, float, float]:
-    """The shares of a rod's middle line (25 samples over 80 % of its length, on its axis plane)
-    that are flat across (a cylinder's top is shaded across its width; a shadow or the table is
-    not), that look like a cast shadow besides (flat, and the colour of either side's
-    surroundings darkened), and that are the colour of either side's surroundings."""
+class Looks(NamedTuple):
+    """What a rod's middle line and the lines SHADING_AT of its half width each side look like
+    (shares of their samples): `flat` middle flat across (a cylinder's top is shaded across its
+    width; a shadow or the table is not), `dark` middle flat and the surroundings' colour darkened
+    (a cast shadow), `table` middle the surroundings' colour; `shadow_*` the surroundings' colour
+    darkened, flat or not, on the middle line and on the lines at −SHADING_AT and +SHADING_AT;
+    `bare` the table's colour or its shadow, over all three lines."""
+    flat: float
+    dark: float
+    table: float
+    shadow_mid: float
+    shadow_minus: float
+    shadow_plus: float
+    bare: float
+
+
+def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...]) -> Looks:
+    """`Looks` of a rod's measurement (25 samples over 80 % of its length on each line, on its axis
+    plane), against the colours of either side's surroundings (`beside`)."""
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
     r = out.width_m / 2
     a = np.linspace(-0.4, 0.4, 25) * out.length_m
     base = np.array([out.x_m, out.y_m]) + a[:, None] * u
-    col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r).reshape(3, -1, 3)
-    flat = _flat_across(col[0], col[1], col[2])
-    dark = np.zeros(len(a), bool)
-    table = np.zeros(len(a), bool)
+    col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r)
+    flat = _flat_across(col[:25], col[25:50], col[50:])
+    shadow = np.zeros(len(col), bool)
+    table = np.zeros(len(col), bool)
     for t in beside:
-        dark |= shadow_like(col[0], t) & flat
-        table |= table_like(col[0], t)
-    return float(flat.mean()), float(dark.mean()), float(table.mean())
+        shadow |= shadow_like(col, t)
+        table |= table_like(col, t)
+    sh = shadow.reshape(3, -1)
+    return Looks(float(flat.mean()), float((sh[0] & flat).mean()), float(table[:25].mean()), float(sh[0].mean()),
+                 float(sh[1].mean()), float(sh[2].mean()), float((shadow | table).mean()))
 
 
 def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, cy: float, yaw: float,
                     width: float) -> Refined:
     """A rod measured on its own cast shadow lying alongside (the shadow's edges run along the
-    sides too, and the network's box (cx, cy, yaw, width) can sit across rod and shadow): where
-    the measured middle is the surroundings' colour darkened and flat across, the rod is looked
-    for one diameter to each side, and taken where its middle is shaded like a cylinder's (and is
-    not the table's colour: a line half on the rod's flank is not flat across either)."""
+    sides too, and the network's box (cx, cy, yaw, width) can sit across rod and shadow), looked
+    for half a diameter and one diameter aside:
+    - where the measured middle is the surroundings' colour darkened and flat across (on the
+      shadow), to each side;
+    - where the measured middle is mostly darkened and so is one side's line but not the other's
+      (half on the rod, half on its shadow: the pair was a line inside the rod and the shadow's
+      outer edge), towards the side that is not.
+    A candidate whose middle is the table's colour is not taken (a line half on the rod's flank is
+    not flat across either). Beside a measurement on the shadow, one is taken where its middle is
+    shaded like a cylinder's and, half a diameter aside, the table's colour and its shadow cover
+    OFF_SHADOW_GAIN less of its lines (`Looks.bare`: a dark rod's flank is darkened too); beside
+    one half on it, where they cover HALF_SHADOW_GAIN less. The least bare is kept."""
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
     c = np.array([out.x_m, out.y_m])
     side_a, side_b, _ = _sides(sp, c, u, out.length_m, out.width_m / 2, out.width_m / 2)
     beside = (side_a, side_b)
-    _, dark, _ = _middle_looks(sp, out, beside)
-    if dark < SHADOW_MIDDLE:
+    look = _middle_looks(sp, out, beside)
+    on_shadow = look.dark >= SHADOW_MIDDLE
+    lit = 0.0  # the side (of v) whose line is not darkened, where the rod lies half on its shadow
+    if not on_shadow and look.shadow_mid >= HALF_SHADOW_MIDDLE:
+        if look.shadow_minus >= SHADOW_MIDDLE > look.shadow_plus + SHADOW_MIDDLE / 3:
+            lit = 1.0
+        elif look.shadow_plus >= SHADOW_MIDDLE > look.shadow_minus + SHADOW_MIDDLE / 3:
+            lit = -1.0
+    if not on_shadow and not lit:
         return out
     best = None
-    for sgn in (1.0, -1.0):
-        p = c + sgn * out.width_m * v
-        cand = refine_rod(sp, float(p[0]), float(p[1]), out.yaw_rad, out.length_m, out.width_m, spec.height_m,
-                          spec.width_m)
-        if cand is None or _across(cand, cx, cy, yaw) > 0.5 * max(width, 0.005) + 0.006:
-            continue
-        flat, _, table = _middle_looks(sp, cand, beside)
-        if flat < 1 - SHADOW_MIDDLE and table < 1 - SHADOW_MIDDLE and (best is None or flat < best[0]):
-            best = (flat, cand)
+    for sgn in ((1.0, -1.0) if on_shadow else (lit,)):
+        for k in OFF_SHADOW_STEPS:
+            p = c + sgn * k * out.width_m * v
+            cand = refine_rod(sp, float(p[0]), float(p[1]), out.yaw_rad, out.length_m, out.width_m, spec.height_m,
+                              spec.width_m)
+            if cand is None or _across(cand, cx, cy, yaw) > 0.5 * max(width, 0.005) + 0.006:
+                continue
+            got = _middle_looks(sp, cand, beside)
+            if got.table >= 1 - SHADOW_MIDDLE:
+                continue
+            if on_shadow:  # shaded like a cylinder, and, half a diameter aside (on the rod's flank?), less bare
+                ok = got.flat < 1 - SHADOW_MIDDLE and (k == OFF_SHADOW_STEPS[-1] or got.bare <= look.bare - OFF_SHADOW_GAIN)
+            else:
+                ok = got.bare <= look.bare - HALF_SHADOW_GAIN
+            if ok and (best is None or got.bare < best[0]):
+                best = (got.bare, cand)
     return out if best is None else best[1]
 
 
