@@ -55,6 +55,8 @@ EXTENT_AGREE_M = 0.0015  # a bar's fit and its extent agree within this (centre;
 HIDDEN_SHORT = 0.93  # a long part measured shorter than this of its nominal length may have a hidden end
 # (below the family's 5 % tolerance with a margin for the measurement: a part at the short end is not completed)
 HIDDEN_MARGIN_M = 0.005  # an end this close to another part's box is against it
+OTHER_MARGIN_M = 0.003  # a point this far inside another part's box is that part's (its box is within a few mm) ...
+OTHER_MIN_SCORE = 0.5  # ... when that box scores this or more
 EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey levels; shading, highlights)
 EXTENT_COVERED = 0.85  # the extent's stretch must be this much covered by the sides, else it is not used
 INSIDE_BACK_M = 0.001  # a bar's top edge has the bar's colour this far inside it
@@ -638,6 +640,30 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
             & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=1)))
 
 
+def _on_others(sp: EdgeSampler, pts: np.ndarray, z_m: float, others: tuple[Box, ...], own: np.ndarray) -> np.ndarray:
+    """Which points (n, 2) of the plane z = z_m lie, seen along their rays on the rectified plane
+    z = 0 where the network found the parts, inside another part's box shrunk by OTHER_MARGIN_M
+    (parts lie side by side, never stacked: such a point is the other part's). Only boxes scoring
+    OTHER_MIN_SCORE or more count (a faint false box can lie across a part), and not one that
+    holds `own`, the part's own centre (a second box of the same part)."""
+    out = np.zeros(len(pts), bool)
+    if not others:
+        return out
+    C, Hc = sp.C, sp.C[2]
+    k = Hc / max(Hc - z_m, 1e-6)
+    q = C[:2] + (np.concatenate([pts, own[None, :]]) - C[:2]) * k
+    for o in others:
+        if o.score < OTHER_MIN_SCORE:
+            continue
+        u = np.array([math.cos(o.yaw_rad), math.sin(o.yaw_rad)])
+        d = q - (o.x_m, o.y_m)
+        inside = ((np.abs(d @ u) <= o.length_m / 2 - OTHER_MARGIN_M)
+                  & (np.abs(d[:, 1] * u[0] - d[:, 0] * u[1]) <= o.width_m / 2 - OTHER_MARGIN_M))
+        if not inside[-1]:
+            out |= inside[:-1]
+    return out
+
+
 def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: int = 2) -> np.ndarray:
     """A rod's extent samples that are a cast shadow: the table's colour darkened (`shadow`) and
     flat across, and, beside a run of at least `core_n` such samples, up to `grow_n` more that are
@@ -658,7 +684,8 @@ def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: i
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
-            table_bgr: np.ndarray | None = None, weak_below: float = 1.0) -> Extent | None:
+            table_bgr: np.ndarray | None = None, weak_below: float = 1.0, others: tuple[Box, ...] = ()
+            ) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -674,7 +701,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     (EXTENT_FAINT) over a middle neither the table's colour nor its shadow, and shaded across,
     counts half (a light cap on a light table). None when the sides' edges along the middle are
     less than `weak_below` times those beside it (they barely stand out: a white rod's shaded flank
-    on a grey table), or when they do not run along any stretch of the part's length."""
+    on a grey table), or when they do not run along any stretch of the part's length. A sample on
+    another part's box (`others`, `_on_others`) counts as the bare table (a rod touching another's
+    side with its end: the neighbour's edges run across, not along)."""
     reach = 0.53 * nominal_L + END_SPAN_M
     a = np.arange(-reach, reach + EXTENT_STEP_M / 2, EXTENT_STEP_M)
     n = len(a)
@@ -719,6 +748,10 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         # the table nor its shadow and shaded across, count half
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
                  & (np.abs(col[0] - table_bgr).max(axis=1) > FAINT_COLOUR_TOL))
+    if others:
+        on_other = _on_others(sp, base, z_m, others, c)
+        covered &= ~on_other
+        faint &= ~on_other
     weight = np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), np.where(faint, FAINT_WEIGHT, -1.0))
     Q = np.concatenate([[0.0], np.cumsum(weight)])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
@@ -797,7 +830,7 @@ def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smo
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
                nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"],
-               windows: tuple[float, ...] = WIN_M) -> Refined | None:
+               windows: tuple[float, ...] = WIN_M, others: tuple[Box, ...] = ()) -> Refined | None:
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
@@ -858,7 +891,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
             ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
-                          weak_below=WEAK_CONTRAST)  # with none, the ends are searched near the network's centre
+                          weak_below=WEAK_CONTRAST, others=others)  # with none, the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
@@ -979,7 +1012,7 @@ def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...])
 
 
 def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, cy: float, yaw: float,
-                    width: float) -> Refined:
+                    width: float, others: tuple[Box, ...] = ()) -> Refined:
     """A rod measured on its own cast shadow lying alongside (the shadow's edges run along the
     sides too, and the network's box (cx, cy, yaw, width) can sit across rod and shadow), looked
     for half a diameter and one diameter aside:
@@ -1013,7 +1046,7 @@ def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, 
         for k in OFF_SHADOW_STEPS:
             p = c + sgn * k * out.width_m * v
             cand = refine_rod(sp, float(p[0]), float(p[1]), out.yaw_rad, out.length_m, out.width_m, spec.height_m,
-                              spec.width_m)
+                              spec.width_m, others=others)
             if cand is None or _across(cand, cx, cy, yaw) > 0.5 * max(width, 0.005) + 0.006:
                 continue
             got = _middle_looks(sp, cand, beside)
@@ -1101,7 +1134,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     nominal_long = nominal[0] > 1.5 * nominal[1]  # a long box: its extent is searched like a rod's
     out = None
     if shape == "rod":
-        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m)
+        out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m, others=others)
         if out is not None:
             moved_across = _across(out, cx, cy, box.yaw_rad) > ROD_ACROSS_MAX_M
             if moved_across or abs(wrap_half(out.yaw_rad - box.yaw_rad)) > ROD_YAW_MAX_RAD:
@@ -1109,12 +1142,12 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
                 # than its error: a cast shadow or a neighbour lying alongside took a side. Measured
                 # again close to the network's axis; a turned one is kept where the two agree along it
                 again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
-                                   windows=ROD_NARROW_WIN_M)
+                                   windows=ROD_NARROW_WIN_M, others=others)
                 if again is not None and (moved_across or abs((again.x_m - out.x_m) * math.cos(out.yaw_rad)
                                                                + (again.y_m - out.y_m) * math.sin(out.yaw_rad))
                                           <= ROD_ALONG_AGREE_M):
                     out = again
-            out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width)
+            out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width, others)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
