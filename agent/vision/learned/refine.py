@@ -613,6 +613,7 @@ class Extent:
     minus_m: float
     dark_plus_m: float = 0.0
     dark_minus_m: float = 0.0
+    short: bool = False  # the sides run along less than the shortest part: an end of it is faint or hidden
 
 
 def table_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
@@ -766,6 +767,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         row = int(np.argmax(tot[np.arange(len(ks)), flat_best]))  # the first length with the best sum
         i, k = int(flat_best[row]), int(ks[row])
         arg = (i, i + k - 1)
+        short = row == 0
     if arg is None or int(np.count_nonzero(covered[arg[0]:arg[1] + 1])) < EXTENT_COVERED * (arg[1] - arg[0] + 1):
         return None  # the sides do not run along the stretch: the lines are off the part (a wrong yaw)
     # beyond each end, the table-darkened run between the sides: the part's shadow, or a dark cap
@@ -777,7 +779,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         while 0 <= i + step * k < n and (grey[i + step * k] or (0 <= i + step * (k + 1) < n and grey[i + step * (k + 1)])):
             k += 1
         grow.append(k * EXTENT_STEP_M)
-    return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1])
+    return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1], short)
 
 
 def _sides(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, length: float, half_width: float, z_m: float,
@@ -908,8 +910,12 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         # each millimetre of it taken costing a little of that end's best evidence
         half_ext = 0.5 * (ext.plus_m - ext.minus_m) if (it == 0 and ext is not None) else 0.0
         dark = (ext.dark_plus_m, ext.dark_minus_m) if (it == 0 and ext is not None) else (0.0, 0.0)
+        # an extent at the shortest length holds the rod's sides, not its ends: each end may lie
+        # beyond it, free, up to the longest length
+        slack = (1.06 * nominal_L - 2 * half_ext + EXTENT_WIN_M) if (it == 0 and ext is not None and ext.short) else 0.0
         de = DS_M / 2
-        grids = [np.arange(nominal_L * 0.47 - span, nominal_L * 0.53 + span + d + de / 2, de) for d in dark]
+        top_a = max(nominal_L * 0.53 + span, half_ext + slack)
+        grids = [np.arange(nominal_L * 0.47 - span, top_a + d + de / 2, de) for d in dark]
         se_end = float(max(grids[0][-1], grids[1][-1])) * k_top + 0.006
         ends_at = []
         for sign, a_grid in ((1.0, grids[0]), (-1.0, grids[1])):
@@ -950,18 +956,19 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             e = np.interp(pos_top, se, g) + np.where(far, 0.0, np.interp(pos_bot, se, g))
             at = 0 if k == 0 else len(grids[0])
             off = off_all[at:at + len(a_grid)]
-            if half_ext > 0 and d == 0:
+            if half_ext > 0 and d == 0 and not slack:
                 off = off | (np.abs(near_in[at:at + len(a_grid)] - col_ref[k]).max(axis=1) > END_COLOUR_TOL)
             e = e * np.where(off, 0.2, 1.0)
             if half_ext > 0:  # the extent's end is known to about its sample spacing: further costs
-                e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(np.abs(a_grid - half_ext) - EXTENT_FREE_M, 0.0)
+                beyond = np.where(a_grid > half_ext, np.maximum(a_grid - half_ext - slack, 0.0), half_ext - a_grid)
+                e = e - EXTENT_COST_PER_M * float(e.max()) * np.maximum(beyond - EXTENT_FREE_M, 0.0)
             if d > 0:
                 e = e - DARK_COST_PER_M * float(e.max()) * np.maximum(a_grid - half_ext, 0.0)
             ev.append(e)
         tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at grids[0][i], − end at −grids[1][j]
         length_ok = np.abs(grids[0][:, None] + grids[1][None, :] - nominal_L) <= 0.06 * nominal_L
         shift = grids[0][:, None] - grids[1][None, :]
-        shift_ok = (shift <= 2 * span + dark[0]) & (shift >= -2 * span - dark[1])
+        shift_ok = (shift <= 2 * span + dark[0] + slack) & (shift >= -2 * span - dark[1] - slack)
         tot = np.where(length_ok & shift_ok, tot, -np.inf)
         i, j = np.unravel_index(int(np.argmax(tot)), tot.shape)
         ends = [float(grids[0][i]), -float(grids[1][j])]
