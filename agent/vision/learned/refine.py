@@ -87,6 +87,7 @@ END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agr
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
 END_OUT_M = 0.003  # a candidate whose inside is the table this far past it darkened, flat across, is a shadow's end
+DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -818,6 +819,15 @@ def shadows_end(inside: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, past
     return shadow_like(inside, past) & _flat_across(inside, side_a, side_b)
 
 
+def _no_disc(faces: np.ndarray, disc: np.ndarray, inside: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
+    """Per candidate end of a rod whose end disc would face the camera (`faces`): is the disc's
+    middle (`disc`) the table instead, lit at least as the rod's top just inside the end? A disc
+    shows the rod's colour, or a darker one where it faces away from the light (and may then be
+    a dark table's colour); a candidate one disc too far out has its top edge on the real disc's
+    bottom edge and the table where its disc would be (a lit disc's top edge hardly shows)."""
+    return faces & table_like(disc, table_bgr) & (disc.sum(axis=1) >= inside.sum(axis=1))
+
+
 def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smooth: bool = False) -> np.ndarray:
     """Per sample, is a rod's top flat across towards one side at least (its middle's colour and
     one side's at SHADING_AT of the half width agree within SHADING_TOL)? A cylinder is shaded
@@ -942,14 +952,20 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         blocks = ((END_COLOUR_IN_M[0], 0.0), (END_COLOUR_IN_M[1], 0.0), (END_COLOUR_IN_M[0], -SHADING_AT),
                   (END_COLOUR_IN_M[0], SHADING_AT), (-END_OUT_M, 0.0))
         inner = np.concatenate([sign * (e[1] - d_in)[:, None] * u + tip + f * r * v for d_in, f in blocks
-                                for sign, e in zip((1.0, -1.0), ends_at, strict=True)])
+                                for sign, e in zip((1.0, -1.0), ends_at, strict=True)]
+                               # an end disc facing the camera shows between its top's and its bottom's edges
+                               + [sign * (0.5 * (e[1] + e[2]))[:, None] * u + tip
+                                  for sign, e in zip((1.0, -1.0), ends_at, strict=True)])
         # and, past an extent's end with nothing dark beyond it, the rod's colour there
         ref_at = [tip + sign * (half_ext - END_REF_IN_M) * u for sign in (1.0, -1.0)]
         col_in = sp.colours(np.concatenate([inner, np.array(ref_at)]), r)
         col_ref, col_in = col_in[-2:], col_in[:-2]
         n_all = len(grids[0]) + len(grids[1])  # both ends' candidates, block by block
-        near_in, far_in, side_a, side_b, past = (col_in[q * n_all:(q + 1) * n_all] for q in range(5))
+        near_in, far_in, side_a, side_b, past, disc = (col_in[q * n_all:(q + 1) * n_all] for q in range(6))
         off_all = (np.abs(near_in - far_in).max(axis=1) > END_COLOUR_TOL) | shadows_end(near_in, side_a, side_b, past)
+        if shadow_of is not None:
+            off_all |= _no_disc(np.concatenate([~e[0] & (np.abs(e[1] - e[2]) >= DISC_MIN_M) for e in ends_at]),
+                                disc, near_in, shadow_of)
         ev = []
         for k, ((far, pos_top, pos_bot, _), a_grid, d) in enumerate(zip(ends_at, grids, dark, strict=True)):
             g = g2[k * nl:(k + 1) * nl].mean(axis=0)
