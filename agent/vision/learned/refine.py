@@ -55,6 +55,8 @@ EXTENT_AGREE_M = 0.0015  # a bar's fit and its extent agree within this (centre;
 HIDDEN_SHORT = 0.93  # a long part measured shorter than this of its nominal length may have a hidden end
 # (below the family's 5 % tolerance with a margin for the measurement: a part at the short end is not completed)
 HIDDEN_MARGIN_M = 0.005  # an end this close to another part's box is against it
+CONFIDENT_SCORE = 0.6  # a long part's box scoring this or more ...
+MOVE_MAX = 0.1  # ... has its centre within this share of the part's length along its axis
 OTHER_MARGIN_M = 0.003  # a point this far inside another part's box is that part's (its box is within a few mm) ...
 OTHER_MIN_SCORE = 0.5  # ... when that box scores this or more
 EXTENT_COLOUR_TOL = 45.0  # a bar's top keeps its colour within this (grey levels; shading, highlights)
@@ -469,18 +471,19 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
 
 
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
-               nominal: tuple[float, float], others: tuple[Box, ...] = ()) -> Refined | None:
+               nominal: tuple[float, float], others: tuple[Box, ...] = (), use_extent: bool = True) -> Refined | None:
     """The rectangle fitted around the network's box — with the top's colour checked inside each
     edge where another part's box is near (`others`: a touching neighbour's parallel edge); for a
     long box, its extent along the length then checked on the long sides (`_extent`: a neighbour
     touching an end, or an edge inside the top face, can hold an end's picks) and, where the
-    extent disagrees, a last colour-checked pass from the extent with narrow windows."""
+    extent disagrees, a last colour-checked pass from the extent with narrow windows
+    (`use_extent=False`: the rectangle fitted around the network's box only)."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
-    if nominal[0] > 1.5 * nominal[1]:
+    if use_extent and nominal[0] > 1.5 * nominal[1]:
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
         ext = _extent(sp, np.array([cx, cy]), u, v, width / 2, -width / 2, t_m, nominal[0], EXTENT_SIDE_M["box"],
@@ -842,7 +845,10 @@ def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smo
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
                nominal_d: float, nominal_L: float, iterations: int = ITERATIONS["rod"],
-               windows: tuple[float, ...] = WIN_M, others: tuple[Box, ...] = ()) -> Refined | None:
+               windows: tuple[float, ...] = WIN_M, others: tuple[Box, ...] = (), use_extent: bool = True
+               ) -> Refined | None:
+    """`use_extent=False`: the ends searched near the network's centre (WEAK_SPAN_M), as where
+    the sides give no extent."""
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
@@ -900,7 +906,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         v = np.array([-u[1], u[0]])
         lat_C = float((C[:2] - c) @ v)
         ax_C = float((C[:2] - c) @ u)
-        if it == 0:  # the extent from the silhouettes first: the network's centre can be far off along the axis
+        if it == 0 and use_extent:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
             ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
                           weak_below=WEAK_CONTRAST, others=others)  # with none, the ends are searched near the network's centre
@@ -1092,6 +1098,17 @@ def _across(out: Refined, cx: float, cy: float, yaw: float) -> float:
     return abs(-(out.x_m - cx) * math.sin(yaw) + (out.y_m - cy) * math.cos(yaw))
 
 
+def _moved_far(out: Refined | None, box: Box, cx: float, cy: float, nominal_length_m: float) -> bool:
+    """Did a long part's measurement move along the network's axis further than MOVE_MAX of its
+    length from a confident box (score CONFIDENT_SCORE or more)? Such a box's centre is within
+    about a tenth of the length (rods: 11 mm at most over 1350 on the development scenes); a
+    measurement further off took a shadow, a dark cap or a neighbour for the part."""
+    if out is None or box.score < CONFIDENT_SCORE:
+        return False
+    along = abs((out.x_m - cx) * math.cos(box.yaw_rad) + (out.y_m - cy) * math.sin(box.yaw_rad))
+    return along > MOVE_MAX * nominal_length_m
+
+
 def seen_height_m(spec: ObjectSpec) -> float:
     """The height whose parallax the rectified image shows: the top face; a rod's axis."""
     return spec.thickness_m / 2 if spec.resolved_shape == "rod" else spec.thickness_m
@@ -1171,10 +1188,20 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
                                           <= ROD_ALONG_AGREE_M):
                     out = again
             out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width, others)
+            if _moved_far(out, box, cx, cy, nominal[0]):
+                again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m, others=others,
+                                   use_extent=False)
+                if again is not None and not _moved_far(again, box, cx, cy, nominal[0]):
+                    out = again
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
         out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal, others)
+        if nominal_long and _moved_far(out, box, cx, cy, nominal[0]):
+            again = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal, others,
+                               use_extent=False)
+            if again is not None and not _moved_far(again, box, cx, cy, nominal[0]):
+                out = again
     ok = out is not None and all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad))
     if ok:  # the fit stayed on the network's part: across it within its half width, along it within the search
         d = np.array([out.x_m - cx, out.y_m - cy])
