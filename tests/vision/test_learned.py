@@ -139,7 +139,9 @@ def test_refinement_measures_each_class_to_a_fraction_of_a_millimetre(cfg):
 def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(cfg):
     """The network's centre and length are its least certain outputs: a rod's or a bar's box 15-25 mm
     off along the axis (a cap's boundary or a neighbour's edge is then within the end search) is
-    put back on the part by where its long sides run (`_extent`), to within 1.5 mm."""
+    put back on the part by where its long sides run (`_extent`), to within 1.5 mm. (The shipped
+    network's boxes that far off score low, 0.4 here: a confident one is within a tenth of the
+    length, and a measurement that far from it is measured again near it, `_moved_far`.)"""
     from agent.vision.camera.scene import render_random
     from agent.vision.learned.refine import EdgeSampler, refine
     from agent.vision.workspace import WorkspaceLocator
@@ -160,7 +162,7 @@ def test_a_long_part_found_far_off_along_its_axis_is_put_back_by_its_long_sides(
                 continue
             b = boxes[j]
             off = rng.choice([-1.0, 1.0]) * rng.uniform(0.015, 0.025)
-            coarse = Box(0, 0.9, b.x_m + off * math.cos(b.yaw_rad), b.y_m + off * math.sin(b.yaw_rad),
+            coarse = Box(0, 0.4, b.x_m + off * math.cos(b.yaw_rad), b.y_m + off * math.sin(b.yaw_rad),
                          b.length_m * rng.uniform(0.96, 1.04), b.width_m, b.yaw_rad + rng.normal(0, 0.01))
             r = refine(sp, coarse, cfg.object(o.label), tuple(boxes[:j] + boxes[j + 1:]))
             assert r.refined
@@ -490,6 +492,163 @@ def test_a_black_rod_is_not_moved_off_itself_onto_the_table_beside_it(cfg, monke
     looks = R._middle_looks
     monkeypatch.setattr(R, "_middle_looks", lambda sp_, out, beside: looks(sp_, out, beside)._replace(table=0.0))
     assert R._off_the_shadow(sp, on, spec, on.x_m, on.y_m, on.yaw_rad, on.width_m) is not on
+
+
+@pytest.fixture(scope="module")
+def shipped(cfg):
+    """The learned detector with the shipped model, at the cell's min_score."""
+    from agent.vision.learned.detector import LearnedDetector
+    from agent.vision.workspace import WorkspaceLocator
+
+    return LearnedDetector(cfg, WorkspaceLocator(cfg))
+
+
+def _error_at(cfg, det, seed: int, i: int, label: str, at: tuple[float, float]) -> float:
+    """The shipped detector on family scene (seed, i): how far its nearest measurement of the part
+    of `label` lying at `at` (workspace m) is from the part's truth (m)."""
+    from agent.vision.camera.scene import render_random
+
+    img, truth = render_random(cfg, np.random.default_rng([seed, i]))
+    o = min((o for o in truth.objects if o.label == label), key=lambda o: math.dist(o.position_table_m[:2], at))
+    assert math.dist(o.position_table_m[:2], at) < 0.001
+    det.reset()  # the same frame again is otherwise not measured again
+    found = [d for d in det.measure(img) if d.label == label]
+    return min(math.dist(d.position_m[:2], o.position_table_m[:2]) for d in found)
+
+
+def test_a_shadows_fall_off_at_its_edges_counts_as_shadow():
+    """`_grown_dark`: darkened and flat across is a shadow; beside a run of 3 such samples, up to 2
+    more that are only darkened are too (the shadow's edges); a lone flat sample does not grow."""
+    from agent.vision.learned.refine import _grown_dark
+
+    shadow = np.array([0, 1, 1, 1, 1, 1, 1, 1, 0, 1, 1, 0], bool)
+    flat = np.array([0, 0, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0], bool)
+    assert _grown_dark(shadow, flat).astype(int).tolist() == [0, 1, 1, 1, 1, 1, 1, 0, 0, 1, 0, 0]
+    assert not _grown_dark(np.zeros(5, bool), np.ones(5, bool)).any()
+
+
+def test_a_rod_is_not_lengthened_into_its_shadow_where_the_shadow_falls_off(cfg, shipped, monkeypatch):
+    """A rod whose shadow runs on past its dark cap, its sides' edges strongest where the shadow's
+    edges fall off onto the table (not flat across there): within 1 mm; counting only the flat
+    samples as shadow, more than 2 mm off (measured: 7.6 mm)."""
+    from agent.vision.learned import refine as R
+
+    case = (14, 28, "marker", (0.2821, 0.2027))
+    assert _error_at(cfg, shipped, *case) < 0.001
+    monkeypatch.setattr(R, "_grown_dark", lambda shadow, flat, **kw: shadow & flat)
+    assert _error_at(cfg, shipped, *case) > 0.002
+
+
+def test_a_rod_measured_on_or_half_on_its_shadow_is_found_beside_it(cfg, shipped, monkeypatch):
+    """Two rods whose network boxes sit across rod and shadow: one measured on the shadow, whose
+    rod lies half a diameter aside; one measured half on it (its middle and one side's line
+    darkened). Both within 1 mm; without looking half a diameter aside and towards the lit side,
+    both more than 5 mm off (measured: 10.2 and 8.1 mm)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(16, 37, "marker", (0.1702, 0.1690)), (16, 34, "marker", (0.2195, 0.2276))]
+    assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
+    monkeypatch.setattr(R, "OFF_SHADOW_STEPS", (1.0,))
+    monkeypatch.setattr(R, "HALF_SHADOW_MIDDLE", 2.0)
+    assert all(_error_at(cfg, shipped, *c) > 0.005 for c in cases)
+
+
+def test_a_rods_extent_does_not_run_onto_the_part_its_end_touches(cfg, shipped, monkeypatch):
+    """A rod whose end touches another rod's side (a T): the samples on the other's confident box
+    count as bare table, and the rod is within 1 mm; without, its extent runs across the other rod
+    and it is more than 3 mm off (measured: 5.2 mm)."""
+    from agent.vision.learned import refine as R
+
+    case = (15, 53, "marker", (0.1489, 0.1676))
+    assert _error_at(cfg, shipped, *case) < 0.001
+    monkeypatch.setattr(R, "OTHER_MIN_SCORE", 2.0)
+    assert _error_at(cfg, shipped, *case) > 0.003
+
+
+def test_a_faint_box_does_not_block_a_rods_extent(cfg):
+    """`_on_others`: a point on another confident box is that part's; not on a box below
+    OTHER_MIN_SCORE, nor on one that holds the part's own centre (a second box of it)."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned.refine import OTHER_MIN_SCORE, EdgeSampler, _on_others
+    from agent.vision.workspace import WorkspaceLocator
+
+    img, _ = render_random(cfg, np.random.default_rng([12, 0]))
+    pose = WorkspaceLocator(cfg).locate(img)
+    sp = EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+    pts = np.array([[0.20, 0.15], [0.30, 0.15]])
+    own = np.array([0.10, 0.15])  # on the plane z = 0, the rectified plane itself: no parallax
+    box = Box(1, OTHER_MIN_SCORE, 0.30, 0.15, 0.06, 0.02, 0.0)
+    assert _on_others(sp, pts, 0.0, (box,), own).tolist() == [False, True]
+    faint = Box(1, OTHER_MIN_SCORE - 0.01, 0.30, 0.15, 0.06, 0.02, 0.0)
+    assert not _on_others(sp, pts, 0.0, (faint,), own).any()
+    twin = Box(0, 0.9, 0.15, 0.15, 0.125, 0.017, 0.0)  # holds the part's own centre
+    assert not _on_others(sp, pts, 0.0, (twin,), own).any()
+
+
+def test_a_rods_end_is_not_taken_one_disc_too_far_out(cfg, shipped, monkeypatch):
+    """Rods whose end disc faces the camera, lit like their top (the disc's top edge hardly shows):
+    a candidate end one disc further out has the table where its disc would be and is not taken.
+    Three such rods within 1 mm; without the check, the first more than 2 mm off (measured 2.6 mm)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(15, 2, "marker", (0.1693, 0.1877)), (15, 44, "marker", (0.1313, 0.2035)),
+             (13, 15, "marker", (0.1111, 0.1393))]
+    assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
+    monkeypatch.setattr(R, "_no_disc", lambda faces, *a: np.zeros_like(faces))
+    assert _error_at(cfg, shipped, *cases[0]) > 0.002
+
+
+def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cfg, shipped, monkeypatch):
+    """Two rods and a bar whose measurement, led by a shadow or a dark body, moved along the axis
+    more than a tenth of the length from a confident network box: measured again near the box,
+    within 1 mm; without that, each more than 10 mm off (measured: 33.6, 21.5 and 13.3 mm)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(22, 80, "marker", (0.1408, 0.0734)), (22, 92, "marker", (0.0638, 0.1324)),
+             (21, 60, "bar", (0.0799, 0.1646))]
+    assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
+    monkeypatch.setattr(R, "MOVE_MAX", 10.0)
+    assert all(_error_at(cfg, shipped, *c) > 0.010 for c in cases)
+
+
+def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
+    """A rod whose light cap on a light table barely shows: its sides run along less than the
+    shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within
+    1 mm; with the extent's ends held, more than 3 mm off (measured: 7.6 mm)."""
+    import dataclasses
+
+    from agent.vision.camera.parts import Material
+    from agent.vision.camera.scene import render, sample_scene
+    from agent.vision.learned import refine as R
+    from agent.vision.workspace import WorkspaceLocator
+
+    rng = np.random.default_rng([777, 5])
+    scene = sample_scene(cfg, rng, 1, ["marker"])
+    t = 200 + rng.uniform(0, 20)
+    table = (t, t + rng.uniform(-5, 5), t + rng.uniform(-5, 5))
+    cap = tuple(float(np.clip(c - rng.uniform(35, 50), 0, 255)) for c in table)
+    rod = dataclasses.replace(scene.parts[0], body=Material((60.0, 60.0, 170.0)), cap=Material(cap), cap_fraction=0.33)
+    scene = dataclasses.replace(scene, parts=(rod,), table=dataclasses.replace(scene.table, bgr=table))
+    img, truth = render(cfg, scene, rng)
+    pose = WorkspaceLocator(cfg).locate(img)
+    sp = R.EdgeSampler(img, pose.T_camera_workspace, cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+    box, o = _true_boxes(truth, sp.C)[0], truth.objects[0]
+    shorts = []
+    extent = R._extent
+
+    def seen(*a, **kw):
+        out = extent(*a, **kw)
+        shorts.append(out is not None and out.short)
+        return out
+
+    def error() -> float:
+        r = R.refine(sp, box, cfg.object("marker"))
+        return math.dist((r.x_m, r.y_m), o.position_table_m[:2])
+
+    monkeypatch.setattr(R, "_extent", seen)
+    assert error() < 0.001 and shorts == [True]
+    monkeypatch.setattr(R, "_extent", lambda *a, **kw: dataclasses.replace(extent(*a, **kw), short=False))
+    assert error() > 0.003
 
 
 def test_vision_agent_with_a_missing_model_exits_2_before_the_bus(tmp_path):
