@@ -588,14 +588,15 @@ def test_a_faint_box_does_not_block_a_rods_extent(cfg):
 def test_a_rods_end_is_not_taken_one_disc_too_far_out(cfg, shipped, monkeypatch):
     """Rods whose end disc faces the camera, lit like their top (the disc's top edge hardly shows):
     a candidate end one disc further out has the table where its disc would be and is not taken.
-    Three such rods within 1 mm; without the check, the first more than 2 mm off (measured 2.6 mm)."""
+    Three such rods within 0.5 mm; without the check, the last two more than 1 mm off (measured 1.7
+    and 1.3 mm; the first is now also held by the re-measure of a turned rod)."""
     from agent.vision.learned import refine as R
 
     cases = [(15, 2, "marker", (0.1693, 0.1877)), (15, 44, "marker", (0.1313, 0.2035)),
              (13, 15, "marker", (0.1111, 0.1393))]
-    assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
+    assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases)
     monkeypatch.setattr(R, "_no_disc", lambda faces, *a: np.zeros_like(faces))
-    assert _error_at(cfg, shipped, *cases[0]) > 0.002
+    assert all(_error_at(cfg, shipped, *c) > 0.001 for c in cases[1:])
 
 
 def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cfg, shipped, monkeypatch):
