@@ -22,10 +22,13 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   (`_extent`), so a cap's boundary, a neighbour's edge or the part's shadow does not hold an end
   (a cast shadow is the table's colour darkened and, unlike a cylinder's top, flat across: it
   counts against the extent, its outer edge does not hold a rod's side, and a rod measured on
-  its shadow lying alongside is looked for one diameter aside, `_off_the_shadow`); a rod's end
-  has one colour inside it, the rod's;
+  its shadow lying alongside is looked for half a diameter and one diameter aside,
+  `_off_the_shadow`); the extent does not run onto another confident part's box (`_on_others`),
+  and one at the shortest length holds the sides, not the ends (a faint cap); a rod's end has one
+  colour inside it, the rod's, and an end disc facing the camera is not the table (`_no_disc`);
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
-  completed from the free end (`complete_hidden_end`).
+  completed from the free end (`complete_hidden_end`); a long part that moved far along a
+  confident box's axis is measured again near it (`_moved_far`).
 """
 
 from __future__ import annotations
