@@ -612,6 +612,18 @@ def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cf
     assert all(_error_at(cfg, shipped, *c) > 0.010 for c in cases)
 
 
+def test_a_bars_extent_keeps_its_top_colour_closely(cfg, shipped, monkeypatch):
+    """A bar's extent counts a sample only where the middle line keeps the bar's colour within
+    EXTENT_COLOUR_TOL (35 grey levels), which its shadow past an end does not: two bars within
+    0.5 mm; at 45 levels each more than 1 mm off (measured: 1.06 and 1.18 mm)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(11, 46, "bar", (0.3559, 0.0907)), (14, 49, "bar", (0.2773, 0.2006))]
+    assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases)
+    monkeypatch.setattr(R, "EXTENT_COLOUR_TOL", 45.0)
+    assert all(_error_at(cfg, shipped, *c) > 0.001 for c in cases)
+
+
 def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
     """A rod whose light cap on a light table barely shows: its sides run along less than the
     shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within
