@@ -674,8 +674,9 @@ def _on_others(sp: EdgeSampler, pts: np.ndarray, z_m: float, others: tuple[Box, 
 
 def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: int = 2) -> np.ndarray:
     """A rod's extent samples that are a cast shadow: the table's colour darkened (`shadow`) and
-    flat across, and, beside a run of at least `core_n` such samples, up to `grow_n` more that are
-    only darkened (at a shadow's edges, where its sides fall off onto the table, it is not flat)."""
+    flat across, and the samples within `grow_n` of a run of at least `core_n` such samples that
+    are only darkened (at a shadow's edges, where its sides fall off onto the table, it is not
+    flat)."""
     dark = shadow & flat
     n = len(dark)
     if n == 0 or not dark.any():
