@@ -25,8 +25,11 @@ def test_soak_interrupted_stops_every_process(tmp_path):
     def a_job_loaded() -> bool:
         if not journal.exists():
             return False
-        with sqlite3.connect(journal) as db:
-            return db.execute("SELECT count(*) FROM jobs WHERE state = 'loaded'").fetchone()[0] >= 1
+        try:
+            with sqlite3.connect(journal) as db:
+                return db.execute("SELECT count(*) FROM jobs WHERE state = 'loaded'").fetchone()[0] >= 1
+        except sqlite3.OperationalError:  # the file is there before the agent has made its table
+            return False
 
     code, stdout, stderr, seen = run_watching(
         [*pickcell_cmd(), "soak", "--deliveries", "50", "--seed", "3", "--json", "--base-host", "127.0.60.11",
