@@ -3,6 +3,7 @@ process under it (and can Ctrl-C it)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -77,7 +78,11 @@ def run_watching(cmd: list[str], timeout_s: float, stop_when=None) -> tuple[int,
                     proc.send_signal(signal.SIGINT)  # Ctrl-C
                 assert time.monotonic() < deadline, f"the soak did not end within {timeout_s} s"
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # the test failed while the soak ran: stop it and everything under it
+            seen.update(descendants(proc.pid))
             proc.kill()
             proc.communicate()
+            for line in survivors(seen):  # killed, the soak could not stop its children itself
+                with contextlib.suppress(OSError):
+                    os.kill(int(line.split(":", 1)[0]), signal.SIGKILL)
     return proc.returncode, stdout, stderr, seen
