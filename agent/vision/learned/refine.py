@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import cv2
@@ -765,7 +766,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     Q = np.concatenate([[0.0], np.cumsum(weight)])
     lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
     hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
-    arg = None
+    arg, short = None, False
     ks = np.arange(max(lo_k, 1), min(hi_k, n - 1) + 1)  # stretches of k samples, all at once
     if len(ks):
         starts = np.arange(n + 1)
@@ -1032,15 +1033,16 @@ def _middle_looks(sp: EdgeSampler, out: Refined, beside: tuple[np.ndarray, ...])
     r = out.width_m / 2
     a = np.linspace(-0.4, 0.4, 25) * out.length_m
     base = np.array([out.x_m, out.y_m]) + a[:, None] * u
+    n = len(a)
     col = sp.colours(np.concatenate([base + f * r * v for f in (0.0, -SHADING_AT, SHADING_AT)]), r)
-    flat = _flat_across(col[:25], col[25:50], col[50:])
+    flat = _flat_across(col[:n], col[n:2 * n], col[2 * n:])
     shadow = np.zeros(len(col), bool)
     table = np.zeros(len(col), bool)
     for t in beside:
         shadow |= shadow_like(col, t)
         table |= table_like(col, t)
     sh = shadow.reshape(3, -1)
-    return Looks(float(flat.mean()), float((sh[0] & flat).mean()), float(table[:25].mean()), float(sh[0].mean()),
+    return Looks(float(flat.mean()), float((sh[0] & flat).mean()), float(table[:n].mean()), float(sh[0].mean()),
                  float(sh[1].mean()), float(sh[2].mean()), float((shadow | table).mean()))
 
 
@@ -1068,9 +1070,9 @@ def _off_the_shadow(sp: EdgeSampler, out: Refined, spec: ObjectSpec, cx: float, 
     on_shadow = look.dark >= SHADOW_MIDDLE
     lit = 0.0  # the side (of v) whose line is not darkened, where the rod lies half on its shadow
     if not on_shadow and look.shadow_mid >= HALF_SHADOW_MIDDLE:
-        if look.shadow_minus >= SHADOW_MIDDLE > look.shadow_plus + SHADOW_MIDDLE / 3:
+        if look.shadow_minus >= SHADOW_MIDDLE and look.shadow_plus < 1 - SHADOW_MIDDLE:
             lit = 1.0
-        elif look.shadow_plus >= SHADOW_MIDDLE > look.shadow_minus + SHADOW_MIDDLE / 3:
+        elif look.shadow_plus >= SHADOW_MIDDLE and look.shadow_minus < 1 - SHADOW_MIDDLE:
             lit = -1.0
     if not on_shadow and not lit:
         return out
@@ -1177,6 +1179,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
     nominal_long = nominal[0] > 1.5 * nominal[1]  # a long box: its extent is searched like a rod's
     out = None
+    near_the_box: Callable[[], Refined | None] | None = None  # a long part measured again without its extent
     if shape == "rod":
         out = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m, others=others)
         if out is not None:
@@ -1192,20 +1195,19 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
                                           <= ROD_ALONG_AGREE_M):
                     out = again
             out = _off_the_shadow(sp, out, spec, cx, cy, box.yaw_rad, width, others)
-            if _moved_far(out, box, cx, cy, nominal[0]):
-                again = refine_rod(sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m, others=others,
-                                   use_extent=False)
-                if again is not None and not _moved_far(again, box, cx, cy, nominal[0]):
-                    out = again
+        near_the_box = partial(refine_rod, sp, cx, cy, box.yaw_rad, length, width, spec.height_m, spec.width_m,
+                               others=others, use_extent=False)
     elif shape == "cylinder":
         out = refine_puck(sp, cx, cy, (length + width) / 4, spec.thickness_m, (spec.width_m + spec.height_m) / 4)
     else:
         out = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal, others)
-        if nominal_long and _moved_far(out, box, cx, cy, nominal[0]):
-            again = refine_box(sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal, others,
-                               use_extent=False)
-            if again is not None and not _moved_far(again, box, cx, cy, nominal[0]):
-                out = again
+        if nominal_long:
+            near_the_box = partial(refine_box, sp, cx, cy, box.yaw_rad, length, width, spec.thickness_m, nominal,
+                                   others, use_extent=False)
+    if near_the_box is not None and _moved_far(out, box, cx, cy, nominal[0]):
+        again = near_the_box()  # measured again near a confident box, without the extent
+        if again is not None and not _moved_far(again, box, cx, cy, nominal[0]):
+            out = again
     ok = out is not None and all(math.isfinite(v) for v in (out.x_m, out.y_m, out.length_m, out.width_m, out.yaw_rad))
     if ok:  # the fit stayed on the network's part: across it within its half width, along it within the search
         d = np.array([out.x_m - cx, out.y_m - cy])
