@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from agent.vision.learned import kernels
 from agent.vision.learned.decode import Box, decode, nms
 from agent.vision.learned.rectify import Rectifier, project_workspace
 from agent.vision.learned.refine import EdgeSampler, Refined, refine
@@ -69,6 +70,7 @@ class LearnedDetector:
         self.cfg = cfg
         self.locator = locator
         self.model = OnnxModel.load(cfg.resolve_path(cfg.detector.model), cfg)
+        kernels.warm_up()  # the refinement's compiled loops: built (or read from their cache) now, not on a frame
         self.grid = self.model.grid
         self.rectifier = Rectifier(cfg, self.grid)
         self.K = cfg.camera.camera_matrix()

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 
+from agent.vision.learned import kernels
 from agent.vision.learned.decode import Box, wrap_half
 from agent.vision.learned.rectify import project_workspace
 from schemas.config import ObjectSpec
@@ -114,40 +114,35 @@ class Refined:
 
 
 class EdgeSampler:
-    """Samples the camera image at workspace points, and gradient profiles along lines."""
+    """Samples the camera image at workspace points, and gradient profiles along lines
+    (`kernels`: bilinear, through the lens model, on the plane of the given height)."""
 
     def __init__(self, image_bgr: np.ndarray, T_camera_workspace: np.ndarray, K: np.ndarray, dist: np.ndarray) -> None:
-        # one copy when the frame is a strided view: cv2.remap would otherwise copy it on every call
-        self.img = np.ascontiguousarray(image_bgr)
+        self.img = np.ascontiguousarray(image_bgr, dtype=np.uint8)
         self.T = T_camera_workspace
-        self.K, self.dist = K, dist
+        self.K, self.dist = np.ascontiguousarray(K, dtype=np.float64), dist
         T_wc = np.linalg.inv(T_camera_workspace)
         self.C = T_wc[:3, 3]
         d = np.zeros(5) if dist is None else np.asarray(dist, float).ravel()
-        self._dist5 = tuple(float(x) for x in np.pad(d, (0, 5 - d.size))) if d.size <= 5 else None
-        self._R2 = np.ascontiguousarray(T_camera_workspace[:3, :2].T)  # (2, 3): workspace x, y -> camera
-        self._R3, self._t = T_camera_workspace[:3, 2].copy(), T_camera_workspace[:3, 3].copy()
+        self._dist5 = np.pad(d, (0, 5 - d.size)) if d.size <= 5 else None  # longer models: project_workspace
+        self._planes: dict[float, np.ndarray] = {}
 
-    def _pixels(self, xy: np.ndarray, z_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """Points (n, 2) of the plane z = z_m -> distorted pixel columns and rows (float32 each):
-        `project_workspace` for a plane, with the lens model's constants taken once per frame."""
-        if self._dist5 is None:
-            pts = np.concatenate([xy, np.full((len(xy), 1), z_m)], axis=1)
-            uv = project_workspace(pts, self.T, self.K, self.dist)
-            return uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32)
-        p = xy @ self._R2 + (self._R3 * z_m + self._t)
-        z = np.maximum(p[:, 2], 1e-9)
-        x, y = p[:, 0] / z, p[:, 1] / z
-        k1, k2, p1, p2, k3 = self._dist5
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xy2 = 2 * x * y
-        xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
-        K = self.K
-        u = (K[0, 0] * xd + K[0, 1] * yd + K[0, 2]).astype(np.float32)
-        v = (K[1, 1] * yd + K[1, 2]).astype(np.float32)
-        return u, v
+    def _plane(self, z_m: float) -> np.ndarray:
+        """The plane z = z_m's map to the camera frame, (3, 3): camera = A·(x, y, 1)."""
+        A = self._planes.get(z_m)
+        if A is None:
+            T = np.asarray(self.T, float)
+            A = np.ascontiguousarray(np.column_stack([T[:3, 0], T[:3, 1], T[:3, 2] * z_m + T[:3, 3]]))
+            self._planes[z_m] = A
+        return A
+
+    def _sample(self, xy: np.ndarray, z_m: float) -> np.ndarray:
+        """BGR (n, 3) float32 at workspace points xy (n, 2) of the plane z = z_m."""
+        xy = np.ascontiguousarray(xy, dtype=np.float64)
+        if self._dist5 is not None:
+            return kernels.sample_points(self.img, self._plane(z_m), self.K, self._dist5, xy)
+        uv = project_workspace(np.column_stack([xy, np.full(len(xy), z_m)]), self.T, self.K, self.dist)
+        return kernels.sample_pixels(self.img, np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]))
 
     def part_colour(self, c: np.ndarray, u: np.ndarray, v: np.ndarray, half_l: float, half_w: float, z_m: float
                     ) -> np.ndarray:
@@ -164,9 +159,16 @@ class EdgeSampler:
     def colours(self, xy: np.ndarray, z_m: float) -> np.ndarray:
         """Workspace points (..., 2) on the plane z = z_m -> BGR (..., 3) float32."""
         shape = xy.shape[:-1]
-        u, v = self._pixels(xy.reshape(-1, 2), z_m)
-        out = cv2.remap(self.img, u[None, :], v[None, :], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(*shape, 3).astype(np.float32)
+        return self._sample(xy.reshape(-1, 2), z_m).reshape(*shape, 3)
+
+    def line_colours(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float) -> np.ndarray:
+        """BGR (n_lines, len(s), 3) float32 along the lines origin + s·dir of the plane z = z_m."""
+        origins = np.ascontiguousarray(origins, dtype=np.float64)
+        dirs = np.ascontiguousarray(np.broadcast_to(dirs, origins.shape), dtype=np.float64)
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        if self._dist5 is not None:
+            return kernels.line_colours(self.img, self._plane(z_m), self.K, self._dist5, origins, dirs, s)
+        return self._sample(kernels.line_points(origins, dirs, s), z_m).reshape(len(origins), len(s), 3)
 
     def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float,
                  inside_bgr: np.ndarray | None = None, shadow_of: np.ndarray | None = None) -> np.ndarray:
@@ -176,10 +178,8 @@ class EdgeSampler:
         just outside the part has the table or the neighbour on its inner side. `shadow_of` (the
         table's colour): the same where the colour 1 mm inwards is the table's darkened — the outer
         edge of the part's cast shadow lying alongside."""
-        dirs = np.broadcast_to(dirs, origins.shape)
-        pts = origins[:, None, :] + s[None, :, None] * dirs[:, None, :]
-        v = self.colours(pts, z_m)
-        g = self._magnitude(v, s)
+        v = self.line_colours(origins, dirs, s, z_m)
+        g = kernels.magnitude(v, float(s[1] - s[0]))
         back = int(round(INSIDE_BACK_M / (s[1] - s[0])))
         if (inside_bgr is not None or shadow_of is not None) and 0 < back < len(s):
             inner = v[:, :-back]
@@ -191,24 +191,10 @@ class EdgeSampler:
             g[:, back:] *= np.where(off, 0.2, 1.0).astype(np.float32)
         return g
 
-    @staticmethod
-    def _magnitude(v: np.ndarray, s: np.ndarray) -> np.ndarray:
-        # derivative of a [1, 2, 1]-smoothed profile: [1, 2, 0, -2, -1] / 4 over 2 samples (per metre)
-        d = (v[:, 4:] + 2 * v[:, 3:-1] - 2 * v[:, 1:-3] - v[:, :-4]) / (8 * (s[1] - s[0]))
-        g = np.zeros(v.shape[:2], np.float32)
-        g[:, 2:-2] = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-        return g
-
 
 def _med(x: np.ndarray) -> float:
     """The median of a small 1-D array (np.median's checks cost more than the work here)."""
-    x = np.asarray(x, np.float64).ravel()
-    n = len(x)
-    if n == 0:
-        return 0.0
-    k = n // 2
-    p = np.partition(x, k)
-    return float(p[k]) if n % 2 else 0.5 * float(p[k] + np.max(p[:k]))
+    return float(kernels.median(np.ascontiguousarray(x, dtype=np.float64).ravel()))
 
 
 def _med0(x: np.ndarray) -> np.ndarray:
@@ -222,50 +208,15 @@ def _med0(x: np.ndarray) -> np.ndarray:
     return 0.5 * (p[k - 1] + p[k])
 
 
-def _interp_rows(g: np.ndarray, s: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Row-wise linear interpolation of g (n, len(s)) on the uniform grid s at x (n, m); 0 outside."""
-    f = (x - s[0]) / (s[1] - s[0])
-    i0 = np.clip(np.floor(f).astype(np.intp), 0, len(s) - 2)
-    t = f - i0
-    a = np.take_along_axis(g, i0, axis=1)
-    b = np.take_along_axis(g, i0 + 1, axis=1)
-    v = a + (b - a) * t
-    return np.where((f >= 0) & (f <= len(s) - 1), v, 0.0)
+def _f32(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float32)
 
 
-def _on_grid(g: np.ndarray, s: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """`_interp_rows(g, s, e)` for one offset grid `e` of every line, when e falls on the samples
-    and the midpoints between them (the pair search's grid): slices of g upsampled by two."""
-    ds = s[1] - s[0]
-    f2 = 2.0 * (e[0] - s[0]) / ds
-    k0 = int(round(f2))
-    step = 2.0 * (e[1] - e[0]) / ds if len(e) > 1 else 1.0
-    if abs(f2 - k0) > 1e-6 or abs(step - 1.0) > 1e-6:
-        return _interp_rows(g, s, np.broadcast_to(e[None, :], (g.shape[0], len(e))))
-    n, m = g.shape
-    up = np.zeros((n, 2 * m - 1), np.float64)
-    up[:, 0::2] = g
-    up[:, 1::2] = 0.5 * (g[:, :-1] + g[:, 1:])
-    out = np.zeros((n, len(e)))
-    lo, hi = max(0, -k0), min(len(e), 2 * m - 1 - k0)
-    if hi > lo:
-        out[:, lo:hi] = up[:, k0 + lo:k0 + hi]
-    return out
+def _f64(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
 
 
-def _scores(g: np.ndarray, s: np.ndarray, e: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Per line, the evidence for the top edge at each offset of `e`: G(e), plus G(e + δ) where a
-    wall shows (δ > 0): (n_lines, len(e))."""
-    score = _on_grid(g, s, e)
-    wall = delta > DS_M
-    if np.any(wall):
-        score[wall] += _interp_rows(g[wall], s, e[None, :] + delta[wall, None])
-    return score
-
-
-def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    den = a - 2 * b + c
-    return np.clip(np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
+_NO_SHARE = np.zeros((0, 0, 0))  # `kernels.pair_search` without a fill term
 
 
 def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarray, delta_b: np.ndarray,
@@ -289,44 +240,23 @@ def _pick_pairs(ga: np.ndarray, gb: np.ndarray, s: np.ndarray, delta_a: np.ndarr
         H0, H1 = H1, H0
     R = M + max(abs(H0), abs(H1)) + 1
     e = np.arange(-R, R + 1) * de
-    Sa = _scores(ga, s, e, delta_a)
-    Sb = _scores(gb, s, e, delta_b)
-    # a neighbour's stronger edge must not drag a pair off its part: cap each side's evidence at
-    # its typical strength over the lines
-    Sa = np.minimum(Sa, 1.2 * _med(Sa.max(axis=1)))
-    Sb = np.minimum(Sb, 1.2 * _med(Sb.max(axis=1)))
-    km = np.arange(-M, M + 1)
-    kh = np.arange(H0, H1 + 1)
-    ia = R + km[None, :] + kh[:, None]
-    ib = R - km[None, :] + kh[:, None]
-    tot = Sa[:, ia] + Sb[:, ib]  # (n, nh, nm)
-    top = tot.max(axis=(1, 2))
-    tot = tot - prior_weight * top[:, None, None] * (np.abs(km) / max(M, 1))[None, None, :]
+    ds = float(s[1] - s[0])
+    f2 = 2.0 * (e[0] - s[0]) / ds  # e on the samples and midpoints of s (the usual case): slices
+    k0 = int(round(f2))
+    on_grid = abs(f2 - k0) <= 1e-6 and abs(2.0 * (e[1] - e[0]) / ds - 1.0) <= 1e-6
+    nh = H1 - H0 + 1
     if between is not None:
-        tot = tot - FILL_WEIGHT * top[:, None, None] * between(e[ia], e[ib])
-    if size_bias:
-        tot = tot + size_bias * top[:, None, None] * ((kh - kh.min()) / max(int(kh.max() - kh.min()), 1))[None, :, None]
-    best_m = tot.max(axis=2)  # (n, nh)
-    total = best_m.sum(axis=0)
-    j = int(np.argmax(total))
-    h = kh[j] + (float(_parabola(total[j - 1], total[j], total[j + 1])) if 0 < j < len(kh) - 1 else 0.0)
-    row = tot[:, j, :]
-    k = np.argmax(row, axis=1)
-    kk = np.clip(k, 1, len(km) - 2)
-    n = np.arange(len(k))
-    m = km[k] + np.where(k == kk, _parabola(row[n, kk - 1], row[n, kk], row[n, kk + 1]), 0.0)
+        km = np.arange(-M, M + 1)
+        kh = np.arange(H0, H1 + 1)
+        share = np.ascontiguousarray(between(e[R + km[None, :] + kh[:, None]], e[R - km[None, :] + kh[:, None]]),
+                                     dtype=np.float64)
+    else:
+        share = _NO_SHARE
+    h, m, best_a, best_b = kernels.pick_pairs(
+        _f32(ga), _f32(gb), float(s[0]), ds, e, k0, on_grid, _f64(delta_a), _f64(delta_b), DS_M, R, M, H0, nh,
+        float(prior_weight), float(size_bias), FILL_WEIGHT, share)
     ea, eb = (m + h) * de, (-m + h) * de
-    return ea, eb, Sa.max(axis=1), Sb.max(axis=1)
-
-
-def _group_layout(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For `_robust`: where each group's middle lies once its values are sorted group by group
-    (the lower and upper middle positions, and each sorted position's group number)."""
-    gs = np.sort(groups)
-    n = len(gs)
-    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
-    counts = np.diff(np.r_[starts, n])
-    return starts + (counts - 1) // 2, starts + counts // 2, np.repeat(np.arange(len(starts)), counts)
+    return ea, eb, best_a, best_b
 
 
 def _pair_samples(win: float, h_lo: float, h_hi: float, margin: float) -> np.ndarray:
@@ -339,32 +269,13 @@ def _pair_samples(win: float, h_lo: float, h_hi: float, margin: float) -> np.nda
     return np.arange(-win - k * DS_M, win + k * DS_M + DS_M / 2, DS_M)
 
 
-def _robust(res: np.ndarray, groups: np.ndarray | None = None,
-            layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """Tukey weights from residuals, per group (a side of a rectangle): each group's residuals about
-    its own median, scaled by their median absolute deviation (at least 0.1 mm). Vectorized over
-    the groups: the values sorted group by group (lexsort), each median read at its group's middle
-    (`layout`: `_group_layout(groups)`, computed once for a fit's fixed groups)."""
-    n = len(res)
-    if n == 0:
-        return np.zeros(0)
-    if groups is None:  # one group
-        r = res - _med(res)
-        q = r / (4.0 * max(1.4826 * _med(np.abs(r)), 1e-4))
-        return np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
-    lo, hi, of_sorted = layout if layout is not None else _group_layout(groups)
-    order = np.lexsort((res, groups))
-    xs = res[order]
-    centre = np.empty(n)
-    centre[order] = (0.5 * (xs[lo] + xs[hi]))[of_sorted]
-    r = res - centre
-    a = np.abs(r)
-    order2 = np.lexsort((a, groups))
-    as_ = a[order2]
-    scale = np.empty(n)
-    scale[order2] = np.maximum(1.4826 * 0.5 * (as_[lo] + as_[hi]), 1e-4)[of_sorted]
-    q = r / (4.0 * scale)
-    return np.where(np.abs(q) < 1, (1 - q * q) ** 2, 0.0)
+def _robust(res: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+    """Tukey weights from residuals, per group (a side of a rectangle; None: one group): each
+    group's residuals about its own median, scaled by their median absolute deviation (at least
+    0.1 mm)."""
+    res = _f64(res)
+    g = np.zeros(len(res), np.int64) if groups is None else np.ascontiguousarray(groups, dtype=np.int64)
+    return kernels.tukey_weights(res, g)
 
 
 # ----------------------------------------------------------------------------- bar
@@ -375,11 +286,11 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.n
     """Robust (Tukey-weighted per group) Gauss-Newton: `residual_jac(x) -> (r, J)`; returns (x, weighted rms)."""
     r = w = None
     if groups is None:
-        groups = np.zeros(len(residual_jac(x)[0]), np.intp)
-    layout = _group_layout(groups)
+        groups = np.zeros(len(residual_jac(x)[0]), np.int64)
+    groups = np.ascontiguousarray(groups, dtype=np.int64)
     for _ in range(iterations):
         r, J = residual_jac(x)
-        w = _robust(r, groups, layout)
+        w = _robust(r, groups)
         Jw = J * w[:, None]
         A = Jw.T @ J
         if w.sum() < J.shape[1] + 2:
@@ -392,7 +303,7 @@ def _gauss_newton(residual_jac, x: np.ndarray, iterations: int = 4, groups: np.n
         if np.abs(dx).max() < 1e-7:
             break
     r, _ = residual_jac(x)
-    w = _robust(r, groups, layout)
+    w = _robust(r, groups)
     return x, float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1.0)))
 
 
@@ -634,19 +545,10 @@ def shadow_like(bgr: np.ndarray, table_bgr: np.ndarray) -> np.ndarray:
     """Is each colour (n, 3) the table's darkened (a cast shadow: the same colour scaled by
     SHADOW_K, within SHADOW_TOL)? Colour agnostic: the table is measured beside the part, as one
     colour (3,) or one per sample (n, 3)."""
-    t = np.asarray(table_bgr, np.float64)
-    if t.ndim == 1:
-        tt = float(t @ t)
-        if tt < 1.0:
-            return np.zeros(len(bgr), bool)
-        k = (bgr @ t) / tt
-        res = np.abs(bgr - k[:, None] * t).max(axis=1)
-        return (k >= SHADOW_K[0]) & (k <= SHADOW_K[1]) & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * float(t.max()))
-    tt = np.einsum("ij,ij->i", t, t)
-    k = np.einsum("ij,ij->i", bgr, t) / np.maximum(tt, 1.0)
-    res = np.abs(bgr - k[:, None] * t).max(axis=1)
-    return ((tt >= 1.0) & (k >= SHADOW_K[0]) & (k <= SHADOW_K[1])
-            & (res <= SHADOW_TOL[0] + SHADOW_TOL[1] * k * t.max(axis=1)))
+    bgr = np.asarray(bgr).reshape(-1, 3)
+    bgr = np.ascontiguousarray(bgr, dtype=bgr.dtype if bgr.dtype in (np.float32, np.float64) else np.float32)
+    t = _f64(np.asarray(table_bgr, np.float64).reshape(-1, 3))
+    return kernels.shadow_like(bgr, t, SHADOW_K[0], SHADOW_K[1], SHADOW_TOL[0], SHADOW_TOL[1])
 
 
 def _on_others(sp: EdgeSampler, pts: np.ndarray, z_m: float, others: tuple[Box, ...], own: np.ndarray) -> np.ndarray:
