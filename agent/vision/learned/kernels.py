@@ -21,6 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
+_ROUND = np.float32(2.0**23)
+
 
 @njit(cache=True, nogil=True)
 def _bilinear(img, u, v, out, o):
@@ -33,16 +35,24 @@ def _bilinear(img, u, v, out, o):
         uf, vf = np.float32(-1.0), np.float32(-1.0)
     uf = min(max(uf, np.float32(-1.0)), np.float32(W))  # further out samples the border pixel alone
     vf = min(max(vf, np.float32(-1.0)), np.float32(H))
-    x0, y0 = int(math.floor(uf)), int(math.floor(vf))
+    x0, y0 = int(uf), int(vf)  # floor (the library call costs more than the whole blend)
+    if uf < x0:
+        x0 -= 1
+    if vf < y0:
+        y0 -= 1
     a, b = uf - np.float32(x0), vf - np.float32(y0)
-    xa, ya = min(max(x0, 0), W - 1), min(max(y0, 0), H - 1)
-    xb, yb = min(max(x0 + 1, 0), W - 1), min(max(y0 + 1, 0), H - 1)
+    if 0 <= x0 < W - 1 and 0 <= y0 < H - 1:
+        xa, xb, ya, yb = x0, x0 + 1, y0, y0 + 1
+    else:
+        xa, ya = min(max(x0, 0), W - 1), min(max(y0, 0), H - 1)
+        xb, yb = min(max(x0 + 1, 0), W - 1), min(max(y0 + 1, 0), H - 1)
     for ch in range(3):
         p00, p01 = np.float32(img[ya, xa, ch]), np.float32(img[ya, xb, ch])
         p10, p11 = np.float32(img[yb, xa, ch]), np.float32(img[yb, xb, ch])
         r0 = p00 + a * (p01 - p00)
         r1 = p10 + a * (p11 - p10)
-        out[o, ch] = np.rint(r0 + b * (r1 - r0))
+        # rounded half to even by adding and taking away 2^23 (exact for 0 <= x < 2^22; np.rint is a call)
+        out[o, ch] = (r0 + b * (r1 - r0) + _ROUND) - _ROUND
 
 
 @njit(cache=True, nogil=True)
