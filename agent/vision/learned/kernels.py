@@ -319,6 +319,53 @@ def pick_pairs(ga, gb, s0, ds, e, k0, on_grid, delta_a, delta_b, wall_min, R, M,
     return h, m, best_a, best_b
 
 
+@njit(cache=True, nogil=True)
+def lmeds_line(x, y):
+    """Least median of squares for a line y = p0 + p1·x: of the lines through two of the points
+    (i < j in order, |x_j − x_i| > 1e-9), the first with the smallest median absolute residual.
+    Returns (found, its residuals (n,), that median)."""
+    n = x.shape[0]
+    res = np.empty(n)
+    best_res = np.empty(n)
+    best = np.inf
+    found = False
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = x[j] - x[i]
+            if abs(dx) <= 1e-9:
+                continue
+            p1 = (y[j] - y[i]) / dx
+            p0 = y[i] - p1 * x[i]
+            for k in range(n):
+                res[k] = abs(y[k] - (p0 + p1 * x[k]))
+            med = median(res)
+            if med < best:
+                best, found = med, True
+                best_res[:] = res
+    return found, best_res, best
+
+
+@njit(cache=True, nogil=True)
+def across_difference(middle, side_a, side_b, smooth):
+    """Per sample, the smaller of the largest channel differences between the middle's colour and
+    each side's (float32, as the colours); `smooth`: through a running median of 5 (wrapping)."""
+    n = middle.shape[0]
+    d = np.empty(n, np.float32)
+    for i in range(n):
+        da = max(abs(middle[i, 0] - side_a[i, 0]), abs(middle[i, 1] - side_a[i, 1]), abs(middle[i, 2] - side_a[i, 2]))
+        db = max(abs(middle[i, 0] - side_b[i, 0]), abs(middle[i, 1] - side_b[i, 1]), abs(middle[i, 2] - side_b[i, 2]))
+        d[i] = min(da, db)
+    if not smooth or n == 0:
+        return d
+    out = np.empty(n, np.float32)
+    w = np.empty(5, np.float32)
+    for i in range(n):
+        for k in range(5):
+            w[k] = d[(i + k - 2) % n]
+        out[i] = np.sort(w)[2]
+    return out
+
+
 def warm_up() -> None:
     """Each kernel once on tiny arrays: compiled (or loaded from the cache) now, not on a frame."""
     img = np.zeros((4, 4, 3), np.uint8)
@@ -337,3 +384,6 @@ def warm_up() -> None:
     median(np.zeros(3))
     tukey_weights(np.zeros(3), np.zeros(3, np.int64))
     shadow_like(np.zeros((2, 3), np.float32), np.ones((1, 3)), 0.28, 0.95, 6.0, 0.06)
+    lmeds_line(np.arange(3.0), np.zeros(3))
+    c = np.zeros((3, 3), np.float32)
+    across_difference(c, c, c, True)

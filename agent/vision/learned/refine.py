@@ -509,19 +509,10 @@ def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
 def _lmeds_line_weights(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Least-median-of-squares start for a robust line fit y = p0 + p1·x: the line through two
     points with the smallest median residual; weights 1 for points near it, else 0."""
-    n = len(x)
-    i, j = np.triu_indices(n, 1)
-    dx = x[j] - x[i]
-    ok = np.abs(dx) > 1e-9
-    i, j, dx = i[ok], j[ok], dx[ok]
-    if len(i) == 0:
-        return np.ones(n)
-    p1 = (y[j] - y[i]) / dx
-    p0 = y[i] - p1 * x[i]
-    res = np.abs(y[None, :] - (p0[:, None] + p1[:, None] * x[None, :]))
-    med = _med0(res.T)
-    k = int(np.argmin(med))
-    return (res[k] <= max(3.0 * 1.4826 * med[k], 2e-4)).astype(float)
+    found, res, med = kernels.lmeds_line(_f64(x), _f64(y))
+    if not found:
+        return np.ones(len(x))
+    return (res <= max(3.0 * 1.4826 * med, 2e-4)).astype(float)
 
 
 @dataclass(frozen=True)
@@ -744,10 +735,8 @@ def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smo
     across its width; a shadow (which may lie shifted, half on the table) or the table is not.
     `smooth`: the differences through a running median of 5 along the samples first (noise;
     wrapping at the ends)."""
-    across = np.minimum(np.abs(middle - side_a).max(axis=1), np.abs(middle - side_b).max(axis=1))
-    if smooth:
-        across = np.partition(np.lib.stride_tricks.sliding_window_view(np.pad(across, 2, mode="wrap"), 5), 2, axis=1)[:, 2]
-    return across <= SHADING_TOL[0] + SHADING_TOL[1] * middle.max(axis=1)
+    across = kernels.across_difference(_f32(middle), _f32(side_a), _f32(side_b), smooth)
+    return across <= SHADING_TOL[0] + SHADING_TOL[1] * _f32(middle).max(axis=1)
 
 
 def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, diameter: float,
