@@ -624,6 +624,19 @@ def test_a_bars_extent_keeps_its_top_colour_closely(cfg, shipped, monkeypatch):
     assert all(_error_at(cfg, shipped, *c) > 0.001 for c in cases)
 
 
+def test_a_rods_extent_stops_where_its_middle_is_the_bare_table(cfg, shipped, monkeypatch):
+    """A pale rod on a dark table whose end lies between two pucks: past the end, each side line
+    crosses a puck's rim, so both sides show edges there; the middle line between them is the bare
+    table (its colour, flat across), which is not the rod. Within 0.5 mm; without that test, more
+    than 5 mm off (measured: 6.5 mm, the rod lengthened 13 mm to the pucks)."""
+    from agent.vision.learned import refine as R
+
+    case = (24, 48, "marker", (0.0675, 0.1385))
+    assert _error_at(cfg, shipped, *case) < 0.0005
+    monkeypatch.setattr(R, "ROD_TABLE_MIDDLE", False)
+    assert _error_at(cfg, shipped, *case) > 0.005
+
+
 def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
     """A rod whose light cap on a light table barely shows: its sides run along less than the
     shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within

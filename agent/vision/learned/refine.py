@@ -96,6 +96,7 @@ END_OUT_M = 0.003  # a candidate whose inside is the table this far past it dark
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
+ROD_TABLE_MIDDLE = True  # a rod's extent sample whose middle line is the bare table (its colour, flat across) is not the rod
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
 SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)
 ITERATIONS = {"cylinder": 1, "rod": 2}  # sampling passes (a rod's ends start the least certain)
@@ -647,6 +648,10 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         flat = _flat_across(col[0], col[1], col[2], smooth=True)
         dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
+        if ROD_TABLE_MIDDLE:
+            # the bare table between the sides (its colour, flat across): not the rod, whatever edges
+            # run beside it (a neighbour's rim crossing each side line past an end)
+            covered &= ~(table_like(col[0], table_bgr) & flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
