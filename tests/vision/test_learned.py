@@ -637,6 +637,20 @@ def test_a_rods_extent_stops_where_its_middle_is_the_bare_table(cfg, shipped, mo
     assert _error_at(cfg, shipped, *case) > 0.005
 
 
+def test_a_rod_whose_body_looks_like_a_shadow_still_knows_the_table(cfg, shipped, monkeypatch):
+    """A black rod with a light cap on a grey table: its body is the table's colour darkened, so
+    colour cannot tell its shadow from it; the table's colour still tells the bare table and the
+    cap, whose shaded flank is as dark as the table (its sides only just stand out). Within
+    0.5 mm; without the table's colour there, more than 5 mm off (measured: 9.4 mm, the cap left
+    out)."""
+    from agent.vision.learned import refine as R
+
+    case = (27, 87, "marker", (0.3421, 0.1094))
+    assert _error_at(cfg, shipped, *case) < 0.0005
+    monkeypatch.setattr(R, "ROD_TABLE_ALWAYS", False)
+    assert _error_at(cfg, shipped, *case) > 0.005
+
+
 def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
     """A rod whose light cap on a light table barely shows: its sides run along less than the
     shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within

@@ -96,6 +96,7 @@ END_OUT_M = 0.003  # a candidate whose inside is the table this far past it dark
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
+ROD_TABLE_ALWAYS = True  # a rod whose middle looks like its shadow still has its extent told from the bare table
 ROD_TABLE_MIDDLE = True  # a rod's extent sample whose middle line is the bare table (its colour, flat across) is not the rod
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
 SHADING_TOL = (6.0, 0.05)  # ... a shadow is flat across within this (grey levels + share of the brightest channel)
@@ -588,8 +589,8 @@ def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: i
 
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
-            table_bgr: np.ndarray | None = None, weak_below: float = 1.0, others: tuple[Box, ...] = ()
-            ) -> Extent | None:
+            table_bgr: np.ndarray | None = None, weak_below: float = 1.0, others: tuple[Box, ...] = (),
+            table_colour: np.ndarray | None = None) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -638,24 +639,27 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         dark = shadow_like(col[0], table)
         if np.mean(dark[middle]) >= 0.5:
             dark[:] = False
-    elif table_bgr is not None:
+    elif table_bgr is not None or table_colour is not None:
         # the part's cast shadow has edges along both sides too: a sample that is the table's colour
         # darkened and flat across (a cylinder's top is shaded across its width) is not the part
-        # (`table_bgr`: None where the part's own middle looks so, then neither tells)
+        # (`table_bgr`: None where the part's own middle looks so, then neither tells; the table's
+        # colour, `table_colour`, still tells the bare table and a faint cap)
+        table = table_bgr if table_bgr is not None else table_colour
         mid = 0.5 * (off_hi + off_lo)
         half = 0.5 * (off_hi - off_lo)
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         flat = _flat_across(col[0], col[1], col[2], smooth=True)
-        dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
+        if table_bgr is not None:
+            dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
         if ROD_TABLE_MIDDLE:
             # the bare table between the sides (its colour, flat across): not the rod, whatever edges
             # run beside it (a neighbour's rim crossing each side line past an end)
-            covered &= ~(table_like(col[0], table_bgr) & flat)
+            covered &= ~(table_like(col[0], table) & flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
-                 & (np.abs(col[0] - table_bgr).max(axis=1) > FAINT_COLOUR_TOL))
+                 & (np.abs(col[0] - table).max(axis=1) > FAINT_COLOUR_TOL))
     if others:
         on_other = _on_others(sp, base, z_m, others, c)
         covered &= ~on_other
@@ -704,17 +708,16 @@ def _sides(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, length: float, half_wi
 
 
 def _table_beside(sp: EdgeSampler, c: np.ndarray, yaw: float, length: float, width: float, z_m: float
-                  ) -> np.ndarray | None:
+                  ) -> tuple[np.ndarray, bool]:
     """The table's colour beside a part (the brighter of its two sides: a cast shadow darkens
-    one), for telling its shadow from it; None where the part's own middle (the 5 x 3 grid of
-    `EdgeSampler.part_colour`) is the table's colour darkened (then colour cannot tell its
-    shadow from it)."""
+    one), and whether it tells the part's shadow from the part: not where the part's own middle
+    (the 5 x 3 grid of `EdgeSampler.part_colour`) is the table's colour darkened."""
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
     middle = EdgeSampler.middle_points(c, u, v, length / 2, width / 2)
     side_a, side_b, col = _sides(sp, c, u, length, width / 2, z_m, middle)
     table = max((side_a, side_b), key=lambda t: float(t.sum()))
-    return None if shadow_like(_med0(col)[None, :], table)[0] else table
+    return table, not bool(shadow_like(_med0(col)[None, :], table)[0])
 
 
 def shadows_end(inside: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, past: np.ndarray) -> np.ndarray:
@@ -753,7 +756,8 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     C, Hc = sp.C, sp.C[2]
     rms = 0.0
     ext = None
-    shadow_of = _table_beside(sp, np.array([cx, cy]), yaw, length, diameter, diameter / 2)
+    table, tells_shadow = _table_beside(sp, np.array([cx, cy]), yaw, length, diameter, diameter / 2)
+    shadow_of = table if tells_shadow else None  # the table's colour, for telling the rod's shadow from it
     for it in range(iterations):
         win = windows[min(it, len(windows) - 1)]
         r = diameter / 2
@@ -810,7 +814,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         if it == 0 and use_extent:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
             ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
-                          weak_below=WEAK_CONTRAST, others=others)  # with none, the ends are searched near the network's centre
+                          weak_below=WEAK_CONTRAST, others=others, table_colour=table if ROD_TABLE_ALWAYS else None)  # with none, the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
