@@ -651,6 +651,19 @@ def test_a_rod_whose_body_looks_like_a_shadow_still_knows_the_table(cfg, shipped
     assert _error_at(cfg, shipped, *case) > 0.005
 
 
+def test_a_faint_cap_clipped_at_white_counts_in_its_rods_extent(cfg, shipped, monkeypatch):
+    """A white cap on a pale yellow table, both clipped at white where lit: the cap's lit side
+    shows no edge and its middle looks flat across towards that side, so it did not count as a
+    faint cap. A middle clipped at white counts as shaded across: within 0.5 mm; without that,
+    more than 2 mm off (measured: 3.9 mm, the cap left out)."""
+    from agent.vision.learned import refine as R
+
+    case = (26, 86, "marker", (0.3588, 0.1601))
+    assert _error_at(cfg, shipped, *case) < 0.0005
+    monkeypatch.setattr(R, "FAINT_CLIPPED", False)
+    assert _error_at(cfg, shipped, *case) > 0.002
+
+
 def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
     """A rod whose light cap on a light table barely shows: its sides run along less than the
     shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within

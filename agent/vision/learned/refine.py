@@ -96,6 +96,8 @@ END_OUT_M = 0.003  # a candidate whose inside is the table this far past it dark
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
+FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
+CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 ROD_TABLE_ALWAYS = True  # a rod whose middle looks like its shadow still has its extent told from the bare table
 ROD_TABLE_MIDDLE = True  # a rod's extent sample whose middle line is the bare table (its colour, flat across) is not the rod
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -658,7 +660,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
             covered &= ~(table_like(col[0], table) & flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
-        faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out)) & ~flat & ~dark
+        # (a middle clipped at white may look flat: its lit side is as white as a clipped light table)
+        faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out))
+                 & (~flat | (FAINT_CLIPPED and (col[0].min(axis=1) >= CLIPPED_LEVEL))) & ~dark
                  & (np.abs(col[0] - table).max(axis=1) > FAINT_COLOUR_TOL))
     if others:
         on_other = _on_others(sp, base, z_m, others, c)
