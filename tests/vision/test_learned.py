@@ -664,6 +664,20 @@ def test_a_faint_cap_clipped_at_white_counts_in_its_rods_extent(cfg, shipped, mo
     assert _error_at(cfg, shipped, *case) > 0.002
 
 
+def test_a_rod_whose_cap_is_in_its_extent_is_not_lengthened_into_its_shadow(cfg, shipped, monkeypatch):
+    """Rods whose extent holds both their colours (body and cap, one at each end): a darkened run
+    past either end cannot be more of the cap, so it is not searched for an end. Three rods within
+    0.5 mm; searching the run (a shadow taken for a dark cap), each more than 2 mm off (measured:
+    3.3, 3.2 and 2.9 mm, lengthened 5-6 mm into their shadows)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(24, 78, "marker", (0.1972, 0.1015)), (22, 49, "marker", (0.1495, 0.1101)),
+             (24, 87, "marker", (0.0743, 0.1843))]
+    assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases)
+    monkeypatch.setattr(R, "TWO_COLOURS", False)
+    assert all(_error_at(cfg, shipped, *c) > 0.002 for c in cases)
+
+
 def test_a_rod_with_a_faint_cap_is_searched_past_its_short_extent(cfg, monkeypatch):
     """A rod whose light cap on a light table barely shows: its sides run along less than the
     shortest rod (`Extent.short`), so its ends are searched beyond that extent, and it is within

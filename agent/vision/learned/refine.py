@@ -96,6 +96,9 @@ END_OUT_M = 0.003  # a candidate whose inside is the table this far past it dark
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
+TWO_COLOURS = True
+TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
+TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
 FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
 CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 ROD_TABLE_ALWAYS = True  # a rod whose middle looks like its shadow still has its extent told from the bare table
@@ -631,6 +634,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     middle = np.abs(a) <= 0.25 * nominal_L
     dark = np.zeros(n, bool)
     faint = np.zeros(n, bool)
+    mid_col = None  # a rod's middle line's colours
     if not rounded:  # a flat top of one colour (`colour_tol`), or no colour test
         col = sp.colours(np.concatenate([base, base + (off_hi + TABLE_BESIDE_M) * v, base + (off_lo - TABLE_BESIDE_M) * v]),
                          z_m).reshape(3, n, 3)
@@ -651,6 +655,7 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         half = 0.5 * (off_hi - off_lo)
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
+        mid_col = col[0]
         flat = _flat_across(col[0], col[1], col[2], smooth=True)
         if table_bgr is not None:
             dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
@@ -688,6 +693,8 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
     # beyond each end, the table-darkened run between the sides: the part's shadow, or a dark cap
     # that colour cannot tell from one (the ends' own edges decide there)
     grey = covered & dark
+    if rounded and mid_col is not None and _two_colours(mid_col, arg):
+        grey[:] = False  # the cap is in the extent: a darkened run past either end is not more of it
     grow = []
     for i, step in ((arg[1] + 1, 1), (arg[0] - 1, -1)):
         k = 0
@@ -695,6 +702,21 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
             k += 1
         grow.append(k * EXTENT_STEP_M)
     return Extent(float(a[arg[1]]) + EXTENT_STEP_M / 2, float(a[arg[0]]) - EXTENT_STEP_M / 2, grow[0], grow[1], short)
+
+
+def _two_colours(middle: np.ndarray, arg: tuple[int, int]) -> bool:
+    """Does a rod's extent (samples arg[0] … arg[1] of its middle line's colours) show its body and
+    its cap, one at each end (the median colours of the TWO_COLOUR_AT samples just inside each end
+    differ by more than TWO_COLOUR_TOL in a channel)? Only one colour shows when a cap that
+    colour cannot tell from the rod's shadow was left out."""
+    if not TWO_COLOURS:
+        return False
+    lo, hi = arg
+    k0, k1 = TWO_COLOUR_AT
+    if hi - lo + 1 < 2 * k1:
+        return False
+    a, b = _med0(middle[lo + k0:lo + k1]), _med0(middle[hi - k1 + 1:hi - k0 + 1])
+    return float(np.abs(a - b).max()) > TWO_COLOUR_TOL
 
 
 def _sides(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, length: float, half_width: float, z_m: float,
