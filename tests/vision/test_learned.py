@@ -602,14 +602,16 @@ def test_a_rods_end_is_not_taken_one_disc_too_far_out(cfg, shipped, monkeypatch)
 def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cfg, shipped, monkeypatch):
     """Two rods and a bar whose measurement, led by a shadow or a dark body, moved along the axis
     more than a tenth of the length from a confident network box: measured again near the box,
-    within 1 mm; without that, each more than 10 mm off (measured: 33.6, 21.5 and 13.3 mm)."""
+    within 1 mm; without that, the second rod and the bar more than 10 mm off (measured: 16.5 and
+    11.2 mm). The first rod (33.6 mm off without it when the rule came) is now measured right on
+    its own: its white cap clipped on a light table counts in its extent (`FAINT_CLIPPED`)."""
     from agent.vision.learned import refine as R
 
     cases = [(22, 80, "marker", (0.1408, 0.0734)), (22, 92, "marker", (0.0638, 0.1324)),
              (21, 60, "bar", (0.0799, 0.1646))]
     assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
     monkeypatch.setattr(R, "MOVE_MAX", 10.0)
-    assert all(_error_at(cfg, shipped, *c) > 0.010 for c in cases)
+    assert all(_error_at(cfg, shipped, *c) > 0.010 for c in cases[1:])
 
 
 def test_a_bars_extent_keeps_its_top_colour_closely(cfg, shipped, monkeypatch):
