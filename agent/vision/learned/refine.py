@@ -3,7 +3,8 @@
 The network's box is coarse (a few mm). Here the part is measured on the camera image itself:
 lines across each expected edge are sampled from the image (bilinear, through the lens model) on
 the plane of the edge's height, the colour gradient magnitude along each line (all three channels:
-colour agnostic) gives the edge evidence, and the part's model is fitted to it, sub-pixel.
+colour agnostic) gives the edge evidence, and the part's model is fitted to it, sub-pixel. The
+per-sample loops are compiled (`kernels`); this module keeps the logic.
 
 Heights and walls (the table is the workspace plane z = 0; the camera centre C at height Hc):
 - bar (a box of height t): the top face's edges lie on z = t. On a side facing the camera's foot
@@ -24,7 +25,9 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   counts against the extent, its outer edge does not hold a rod's side, and a rod measured on
   its shadow lying alongside is looked for half a diameter and one diameter aside,
   `_off_the_shadow`); the extent does not run onto another confident part's box (`_on_others`),
-  and one at the shortest length holds the sides, not the ends (a faint cap); a rod's end has one
+  and one at the shortest length holds the sides, not the ends (a faint cap); a rod's extent does
+  not run where its middle is the bare table, a faint cap clipped at white still counts, and with
+  its cap already in the extent no darkened run past an end is searched; a rod's end has one
   colour inside it, the rod's, and an end disc facing the camera is not the table (`_no_disc`);
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
   completed from the free end (`complete_hidden_end`); a long part that moved far along a
