@@ -8,7 +8,8 @@ loop over the samples. Pure functions of arrays: `refine` keeps the logic, this 
 Sampling is OpenCV 5's `cv2.remap` (INTER_LINEAR, BORDER_REPLICATE) to the bit: the refinement's
 thresholds were set on it. The lens model is OpenCV's with 5 coefficients (k1 k2 p1 p2 k3), the
 arithmetic in `rectify.project_workspace`'s order; `refine.EdgeSampler` projects longer models
-itself and samples at the pixels with `sample_pixels`.
+itself and samples at the pixels with `sample_pixels`. Lines are sampled at their points
+(`line_points`, then `sample_points`).
 
 Compiled on first use and cached beside this file (`cache=True`); `warm_up()` does the first use
 on tiny arrays, so a detector pays it when it is built, not on its first frame.
@@ -102,18 +103,6 @@ def line_points(origins, dirs, s):
             out[i * m + j, 0] = origins[i, 0] + s[j] * dirs[i, 0]
             out[i * m + j, 1] = origins[i, 1] + s[j] * dirs[i, 1]
     return out
-
-
-@njit(cache=True, nogil=True)
-def line_colours(img, A, K, d, origins, dirs, s):
-    """BGR (n, m, 3) float32 along the lines origin_i + s_j·dir_i of the plane of `A`."""
-    n, m = origins.shape[0], s.shape[0]
-    out = np.empty((n * m, 3), np.float32)
-    for i in range(n):
-        for j in range(m):
-            u, v = _project(origins[i, 0] + s[j] * dirs[i, 0], origins[i, 1] + s[j] * dirs[i, 1], A, K, d)
-            _bilinear(img, u, v, out, i * m + j)
-    return out.reshape(n, m, 3)
 
 
 @njit(cache=True, nogil=True)
@@ -369,14 +358,11 @@ def across_difference(middle, side_a, side_b, smooth):
 def warm_up() -> None:
     """Each kernel once on tiny arrays: compiled (or loaded from the cache) now, not on a frame."""
     img = np.zeros((4, 4, 3), np.uint8)
-    A = np.eye(3)
-    A[2, 2] = 1.0
-    K, d = np.eye(3), np.zeros(5)
+    A, K, d = np.eye(3), np.eye(3), np.zeros(5)
     o, s = np.zeros((2, 2)), np.arange(5, dtype=np.float64)
     sample_points(img, A, K, d, o)
     sample_pixels(img, np.zeros(2, np.float32), np.zeros(2, np.float32))
-    line_points(o, o, s)
-    magnitude(line_colours(img, A, K, d, o, o, s), 1.0)
+    magnitude(sample_points(img, A, K, d, line_points(o, o, s)).reshape(2, 5, 3), 1.0)
     g, e, delta = np.zeros((2, 9), np.float32), np.arange(-3, 4) * 0.5, np.array([0.0, 1.0])
     for share in (np.zeros((0, 0, 0)), np.zeros((2, 3, 3))):
         for on_grid in (True, False):

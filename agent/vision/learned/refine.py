@@ -176,8 +176,6 @@ class EdgeSampler:
         origins = np.ascontiguousarray(origins, dtype=np.float64)
         dirs = np.ascontiguousarray(np.broadcast_to(dirs, origins.shape), dtype=np.float64)
         s = np.ascontiguousarray(s, dtype=np.float64)
-        if self._dist5 is not None:
-            return kernels.line_colours(self.img, self._plane(z_m), self.K, self._dist5, origins, dirs, s)
         return self._sample(kernels.line_points(origins, dirs, s), z_m).reshape(len(origins), len(s), 3)
 
     def gradient(self, origins: np.ndarray, dirs: np.ndarray, s: np.ndarray, z_m: float,
