@@ -288,7 +288,8 @@ def test_rods_with_strong_cast_shadows_keep_their_ends_and_sides(cfg, monkeypatc
     """Low, strong light: each rod's shadow lies alongside it or runs past an end, with edges along
     both sides like the rod's own. Network-like boxes (a few mm off) refined: with the shadow told
     from the part (the table's colour darkened, flat across), at most 3 % of the rods are off by
-    more than 2 mm; with that test switched off, more than 8 % are."""
+    more than 2 mm; with that test switched off, more than 5 % and twice as many are (measured:
+    2.4 % and 5.9 %; 8 % and more before the size tolerance held some of those ends)."""
     from agent.vision.camera.scene import FamilyRanges, render, sample_scene
     from agent.vision.learned import refine as R
     from agent.vision.workspace import WorkspaceLocator
@@ -327,7 +328,7 @@ def test_rods_with_strong_cast_shadows_keep_their_ends_and_sides(cfg, monkeypatc
     assert with_test <= 0.03, with_test
     monkeypatch.setattr(R, "shadow_like", lambda bgr, table: np.zeros(len(bgr), bool))
     without = share_off()
-    assert without > 0.08, without
+    assert without > 0.05 and without >= 2 * with_test, (with_test, without)
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -604,7 +605,7 @@ def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cf
     more than a tenth of the length from a confident network box: measured again near the box,
     within 1 mm; without that, the second rod and the bar more than 10 mm off (measured: 16.5 and
     11.2 mm). The first rod (33.6 mm off without it when the rule came) is now measured right on
-    its own: its white cap clipped on a light table counts in its extent (`FAINT_CLIPPED`)."""
+    its own."""
     from agent.vision.learned import refine as R
 
     cases = [(22, 80, "marker", (0.1408, 0.0734)), (22, 92, "marker", (0.0638, 0.1324)),
@@ -643,40 +644,42 @@ def test_a_rod_whose_body_looks_like_a_shadow_still_knows_the_table(cfg, shipped
     """A black rod with a light cap on a grey table: its body is the table's colour darkened, so
     colour cannot tell its shadow from it; the table's colour still tells the bare table and the
     cap, whose shaded flank is as dark as the table (its sides only just stand out). Within
-    0.5 mm; without the table's colour there, more than 5 mm off (measured: 9.4 mm, the cap left
-    out)."""
+    0.5 mm; without the table's colour there, more than 2 mm off (measured: 3.7 mm, the cap left
+    out; the rod it came from, 9.4 mm off then, is now held by the size tolerance)."""
     from agent.vision.learned import refine as R
 
-    case = (27, 87, "marker", (0.3421, 0.1094))
+    case = (26, 71, "marker", (0.3313, 0.0720))
     assert _error_at(cfg, shipped, *case) < 0.0005
     monkeypatch.setattr(R, "ROD_TABLE_ALWAYS", False)
-    assert _error_at(cfg, shipped, *case) > 0.005
-
-
-def test_a_faint_cap_clipped_at_white_counts_in_its_rods_extent(cfg, shipped, monkeypatch):
-    """A white cap on a pale yellow table, both clipped at white where lit: the cap's lit side
-    shows no edge and its middle looks flat across towards that side, so it did not count as a
-    faint cap. A middle clipped at white counts as shaded across: within 0.5 mm; without that,
-    more than 2 mm off (measured: 3.9 mm, the cap left out)."""
-    from agent.vision.learned import refine as R
-
-    case = (26, 86, "marker", (0.3588, 0.1601))
-    assert _error_at(cfg, shipped, *case) < 0.0005
-    monkeypatch.setattr(R, "FAINT_CLIPPED", False)
     assert _error_at(cfg, shipped, *case) > 0.002
 
 
 def test_a_rod_whose_cap_is_in_its_extent_is_not_lengthened_into_its_shadow(cfg, shipped, monkeypatch):
     """Rods whose extent holds both their colours (body and cap, one at each end): a darkened run
-    past either end cannot be more of the cap, so it is not searched for an end. Three rods within
+    past either end cannot be more of the cap, so it is not searched for an end. Two rods within
     0.5 mm; searching the run (a shadow taken for a dark cap), each more than 2 mm off (measured:
-    3.3, 3.2 and 2.9 mm, lengthened 5-6 mm into their shadows)."""
+    3.3 and 3.2 mm, lengthened 5-6 mm into their shadows; a third the rule came from is now held
+    by the size tolerance)."""
     from agent.vision.learned import refine as R
 
-    cases = [(24, 78, "marker", (0.1972, 0.1015)), (22, 49, "marker", (0.1495, 0.1101)),
-             (24, 87, "marker", (0.0743, 0.1843))]
+    cases = [(24, 78, "marker", (0.1972, 0.1015)), (22, 49, "marker", (0.1495, 0.1101))]
     assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases)
     monkeypatch.setattr(R, "TWO_COLOURS", False)
+    assert all(_error_at(cfg, shipped, *c) > 0.002 for c in cases)
+
+
+def test_a_rods_length_is_searched_within_the_familys_tolerance(cfg, shipped, monkeypatch):
+    """Each part is within 5 % of its nominal size: a rod's extent and ends are searched within that
+    and half a millimetre more. A white rod whose end touches a bar's shadow, and a rod whose extent
+    ran on at one end: within 1 mm and 0.5 mm; searched within 6 % (the tolerance before), each
+    more than 2 mm off (measured: 5.8 mm, lengthened 12 mm into the shadow; 2.5 mm)."""
+    from agent.vision.learned import refine as R
+
+    cases = [(22, 11, "marker", (0.0889, 0.1977)), (26, 17, "marker", (0.2725, 0.1739))]
+    assert _error_at(cfg, shipped, *cases[0]) < 0.001
+    assert _error_at(cfg, shipped, *cases[1]) < 0.0005
+    monkeypatch.setattr(R, "SIZE_TOL", 0.06)
+    monkeypatch.setattr(R, "LENGTH_MARGIN_M", 0.0)
     assert all(_error_at(cfg, shipped, *c) > 0.002 for c in cases)
 
 

@@ -26,8 +26,9 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   its shadow lying alongside is looked for half a diameter and one diameter aside,
   `_off_the_shadow`); the extent does not run onto another confident part's box (`_on_others`),
   and one at the shortest length holds the sides, not the ends (a faint cap); a rod's extent does
-  not run where its middle is the bare table, a faint cap clipped at white still counts, and with
-  its cap already in the extent no darkened run past an end is searched; a rod's end has one
+  not run where its middle is the bare table, and with its cap already in the extent no darkened
+  run past an end is searched; the extent and a rod's ends are searched within the family's size
+  tolerance (5 %, and half a millimetre more); a rod's end has one
   colour inside it, the rod's, and an end disc facing the camera is not the table (`_no_disc`);
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
   completed from the free end (`complete_hidden_end`); a long part that moved far along a
@@ -99,11 +100,11 @@ END_OUT_M = 0.003  # a candidate whose inside is the table this far past it dark
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
+SIZE_TOL = 0.05  # each part is within this share of its nominal size (the scene family's tolerance) ...
+LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are searched this much beyond it
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
-FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
-CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 ROD_TABLE_ALWAYS = True  # a rod whose middle looks like its shadow still has its extent told from the bare table
 ROD_TABLE_MIDDLE = True  # a rod's extent sample whose middle line is the bare table (its colour, flat across) is not the rod
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
@@ -666,9 +667,8 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
             covered &= ~(table_like(col[0], table) & flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
-        # (a middle clipped at white may look flat: its lit side is as white as a clipped light table)
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out))
-                 & (~flat | (FAINT_CLIPPED and (col[0].min(axis=1) >= CLIPPED_LEVEL))) & ~dark
+                 & ~flat & ~dark
                  & (np.abs(col[0] - table).max(axis=1) > FAINT_COLOUR_TOL))
     if others:
         on_other = _on_others(sp, base, z_m, others, c)
@@ -676,8 +676,8 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         faint &= ~on_other
     weight = np.where(covered, np.where(dark, SHADOW_WEIGHT, 1.0), np.where(faint, FAINT_WEIGHT, -1.0))
     Q = np.concatenate([[0.0], np.cumsum(weight)])
-    lo_k = int(math.floor(0.94 * nominal_L / EXTENT_STEP_M)) - 2
-    hi_k = int(math.ceil(1.06 * nominal_L / EXTENT_STEP_M)) + 2
+    lo_k = int(math.floor(((1 - SIZE_TOL) * nominal_L - LENGTH_MARGIN_M) / EXTENT_STEP_M)) - 2
+    hi_k = int(math.ceil(((1 + SIZE_TOL) * nominal_L + LENGTH_MARGIN_M) / EXTENT_STEP_M)) + 2
     arg, short = None, False
     ks = np.arange(max(lo_k, 1), min(hi_k, n - 1) + 1)  # stretches of k samples, all at once
     if len(ks):
@@ -860,7 +860,9 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         dark = (ext.dark_plus_m, ext.dark_minus_m) if (it == 0 and ext is not None) else (0.0, 0.0)
         # an extent at the shortest length holds the rod's sides, not its ends: each end may lie
         # beyond it, free, up to the longest length
-        slack = (1.06 * nominal_L - 2 * half_ext + EXTENT_WIN_M) if (it == 0 and ext is not None and ext.short) else 0.0
+        slack = 0.0
+        if it == 0 and ext is not None and ext.short:
+            slack = (1 + SIZE_TOL) * nominal_L + LENGTH_MARGIN_M - 2 * half_ext + EXTENT_WIN_M
         de = DS_M / 2
         top_a = max(nominal_L * 0.53 + span, half_ext + slack)
         grids = [np.arange(nominal_L * 0.47 - span, top_a + d + de / 2, de) for d in dark]
@@ -920,7 +922,7 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
                 e = e - DARK_COST_PER_M * float(e.max()) * np.maximum(a_grid - half_ext, 0.0)
             ev.append(e)
         tot = ev[0][:, None] + ev[1][None, :]  # [i, j]: + end at grids[0][i], − end at −grids[1][j]
-        length_ok = np.abs(grids[0][:, None] + grids[1][None, :] - nominal_L) <= 0.06 * nominal_L
+        length_ok = np.abs(grids[0][:, None] + grids[1][None, :] - nominal_L) <= SIZE_TOL * nominal_L + LENGTH_MARGIN_M
         shift = grids[0][:, None] - grids[1][None, :]
         shift_ok = (shift <= 2 * span + dark[0] + slack) & (shift >= -2 * span - dark[1] - slack)
         tot = np.where(length_ok & shift_ok, tot, -np.inf)
