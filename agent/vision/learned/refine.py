@@ -102,6 +102,8 @@ EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs no
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SIZE_TOL = 0.05  # each part is within this share of its nominal size (the scene family's tolerance) ...
 LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are searched this much beyond it
+BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
+BAR_LONGER_M = 0.002  # ... where it is longer by more than this
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
@@ -394,6 +396,25 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
     return out
 
 
+def _ends_held_by_extent(fit: tuple[float, float, float, float, float, float], c_ext: np.ndarray,
+                         length_ext: float, others: tuple[Box, ...]) -> tuple[float, float, float, float, float, float]:
+    """A long box's colour-checked fit from its extent, come out longer than the extent: each end
+    beyond the extent's by more than half of BAR_LONGER_M, and not against another part's box,
+    is put back at the extent's end (the top's own end edge is weaker than the edge of the end
+    face's foot, or of the shadow past it; where both long sides run is the top)."""
+    x, y, yaw, length, width, rms = fit
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    c = np.array([x, y])
+    mid = float((c - c_ext) @ u)  # the fit's centre along its axis from the extent's
+    ends = [mid + length / 2, mid - length / 2]
+    for k, sign in enumerate((1.0, -1.0)):
+        beyond = sign * ends[k] - length_ext / 2
+        if beyond > BAR_LONGER_M / 2 and not _blocked(c_ext + ends[k] * u, others, HIDDEN_MARGIN_M):
+            ends[k] = sign * length_ext / 2
+    c = c + (0.5 * (ends[0] + ends[1]) - mid) * u
+    return float(c[0]), float(c[1]), yaw, ends[0] - ends[1], width, rms
+
+
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
                nominal: tuple[float, float], others: tuple[Box, ...] = (), use_extent: bool = True) -> Refined | None:
     """The rectangle fitted around the network's box — with the top's colour checked inside each
@@ -421,6 +442,8 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         if moved:
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
             if again is not None:
+                if BAR_KEEP_EXTENT and not ext.short and again[3] - length > BAR_LONGER_M:
+                    again = _ends_held_by_extent(again, np.array([cx, cy]), length, others)
                 cx, cy, yaw, length, width, rms = again
     return Refined(cx, cy, t_m, wrap_half(yaw), length, width, rms, True)
 
