@@ -654,6 +654,22 @@ def test_a_rod_whose_body_looks_like_a_shadow_still_knows_the_table(cfg, shipped
     assert _error_at(cfg, shipped, *case) > 0.002
 
 
+def test_a_faint_cap_clipped_at_white_counts_in_its_rods_extent(cfg, shipped, monkeypatch):
+    """White caps on light tables (beige, pale grey), clipped at white where lit: the cap's lit
+    side shows no edge and its middle looks flat across towards that side, so it would not count
+    as a faint cap. A middle clipped at white counts as shaded across: within 0.5 and 2 mm;
+    without that, more than 3 mm off (measured: 8.6 and 3.6 mm, the caps left out). The rule came
+    from a third rod (seed 26, scene 86), now held by the size tolerance; removed as without
+    effect on the development scenes, it broke these two, on scenes not looked at until then."""
+    from agent.vision.learned import refine as R
+
+    cases = [(34, 0, "marker", (0.2752, 0.1983)), (34, 92, "marker", (0.1243, 0.2193))]
+    assert _error_at(cfg, shipped, *cases[0]) < 0.0005
+    assert _error_at(cfg, shipped, *cases[1]) < 0.002
+    monkeypatch.setattr(R, "FAINT_CLIPPED", False)
+    assert all(_error_at(cfg, shipped, *c) > 0.003 for c in cases)
+
+
 def test_a_rod_whose_cap_is_in_its_extent_is_not_lengthened_into_its_shadow(cfg, shipped, monkeypatch):
     """Rods whose extent holds both their colours (body and cap, one at each end): a darkened run
     past either end cannot be more of the cap, so it is not searched for an end. Two rods within

@@ -26,8 +26,8 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   its shadow lying alongside is looked for half a diameter and one diameter aside,
   `_off_the_shadow`); the extent does not run onto another confident part's box (`_on_others`),
   and one at the shortest length holds the sides, not the ends (a faint cap); a rod's extent does
-  not run where its middle is the bare table, and with its cap already in the extent no darkened
-  run past an end is searched; the extent and a rod's ends are searched within the family's size
+  not run where its middle is the bare table, a faint cap clipped at white still counts, and with
+  its cap already in the extent no darkened run past an end is searched; the extent and a rod's ends are searched within the family's size
   tolerance (5 %, and half a millimetre more); a rod's end has one
   colour inside it, the rod's, and an end disc facing the camera is not the table (`_no_disc`);
   a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
@@ -102,6 +102,8 @@ EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs no
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SIZE_TOL = 0.05  # each part is within this share of its nominal size (the scene family's tolerance) ...
 LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are searched this much beyond it
+FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
+CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
 BAR_LONGER_M = 0.002  # ... where it is longer by more than this
 TWO_COLOURS = True
@@ -690,8 +692,9 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
             covered &= ~(table_like(col[0], table) & flat)
         # a light cap on a light table: sides that only just stand out, over a middle that is neither
         # the table nor its shadow and shaded across, count half
+        # (a middle clipped at white may look flat: its lit side is as white as a clipped light table)
         faint = (~covered & (ev > level_out + EXTENT_FAINT * (level_in - level_out))
-                 & ~flat & ~dark
+                 & (~flat | (FAINT_CLIPPED and (col[0].min(axis=1) >= CLIPPED_LEVEL))) & ~dark
                  & (np.abs(col[0] - table).max(axis=1) > FAINT_COLOUR_TOL))
     if others:
         on_other = _on_others(sp, base, z_m, others, c)
