@@ -687,13 +687,19 @@ def test_a_rod_whose_cap_is_in_its_extent_is_not_lengthened_into_its_shadow(cfg,
 def test_a_bar_is_not_lengthened_into_its_shadow_past_its_extent(cfg, shipped, monkeypatch):
     """Dark and coloured bars whose shadow (or end face) lies past an end: the colour-checked refit
     from the extent took the shadow's edge, stronger than the top's, and came out 5-6 mm longer
-    than where both long sides run. Their free ends put back at the extent's: within 0.5 mm;
-    without that, more than 2 mm off (measured: 3.2, 2.2 and 3.0 mm)."""
+    than where both long sides run. Their free ends put back at the extent's where the stretch
+    between is not the top's colour: within 0.5 mm; without that, more than 2 mm off (measured:
+    3.2, 2.2 and 3.0 mm). A white bar whose low-contrast end the extent missed keeps the refit's
+    end (the stretch is the top's colour): within 0.5 mm, and more than 1 mm off when its colour
+    is not asked (measured: 1.2 mm)."""
     from agent.vision.learned import refine as R
 
     cases = [(21, 21, "bar", (0.0902, 0.2709)), (27, 20, "bar", (0.2914, 0.2386)),
              (20, 28, "bar", (0.1879, 0.1591))]
-    assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases)
+    white = (20, 34, "bar", (0.0574, 0.2126))
+    assert all(_error_at(cfg, shipped, *c) < 0.0005 for c in cases + [white])
+    monkeypatch.setattr(R, "BAR_TOP_TOL", (-1.0, 0.0))
+    assert _error_at(cfg, shipped, *white) > 0.001
     monkeypatch.setattr(R, "BAR_KEEP_EXTENT", False)
     assert all(_error_at(cfg, shipped, *c) > 0.002 for c in cases)
 

@@ -105,7 +105,8 @@ LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are 
 FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
 CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
-BAR_LONGER_M = 0.002  # ... where it is longer by more than this
+BAR_LONGER_M = 0.002  # ... where it is longer by more than this ...
+BAR_TOP_TOL = (4.0, 0.02)  # ... and the stretch past an end differs from the top's colour by more than this
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
@@ -398,20 +399,31 @@ def _fit_rectangle(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: fl
     return out
 
 
-def _ends_held_by_extent(fit: tuple[float, float, float, float, float, float], c_ext: np.ndarray,
-                         length_ext: float, others: tuple[Box, ...]) -> tuple[float, float, float, float, float, float]:
+def _ends_held_by_extent(sp: EdgeSampler, fit: tuple[float, float, float, float, float, float], c_ext: np.ndarray,
+                         length_ext: float, t_m: float, others: tuple[Box, ...]
+                         ) -> tuple[float, float, float, float, float, float]:
     """A long box's colour-checked fit from its extent, come out longer than the extent: each end
-    beyond the extent's by more than half of BAR_LONGER_M, and not against another part's box,
-    is put back at the extent's end (the top's own end edge is weaker than the edge of the end
-    face's foot, or of the shadow past it; where both long sides run is the top)."""
+    beyond the extent's by more than half of BAR_LONGER_M, not against another part's box, and
+    with the stretch between the two ends not the top's colour (BAR_TOP_TOL: its shadow, or its
+    end face), is put back at the extent's end. The top's own end edge is weaker than the edge of
+    the end face's foot or of the shadow past it; where both long sides run is the top. (A stretch
+    of the top's colour is the top: a low-contrast end the extent missed.)"""
     x, y, yaw, length, width, rms = fit
     u = np.array([math.cos(yaw), math.sin(yaw)])
+    v = np.array([-u[1], u[0]])
     c = np.array([x, y])
     mid = float((c - c_ext) @ u)  # the fit's centre along its axis from the extent's
     ends = [mid + length / 2, mid - length / 2]
+    top = None
     for k, sign in enumerate((1.0, -1.0)):
         beyond = sign * ends[k] - length_ext / 2
-        if beyond > BAR_LONGER_M / 2 and not _blocked(c_ext + ends[k] * u, others, HIDDEN_MARGIN_M):
+        if beyond <= BAR_LONGER_M / 2 or _blocked(c_ext + ends[k] * u, others, HIDDEN_MARGIN_M):
+            continue
+        if top is None:
+            top = sp.part_colour(c_ext, u, v, length_ext / 2, width / 2, t_m)
+        s = np.arange(length_ext / 2 + DS_M, sign * ends[k] - DS_M / 2, 2 * DS_M)
+        stretch = np.concatenate([c_ext + sign * s[:, None] * u + f * width / 2 * v for f in (-0.5, 0.0, 0.5)])
+        if float(np.abs(_med0(sp.colours(stretch, t_m)) - top).max()) > BAR_TOP_TOL[0] + BAR_TOP_TOL[1] * float(top.max()):
             ends[k] = sign * length_ext / 2
     c = c + (0.5 * (ends[0] + ends[1]) - mid) * u
     return float(c[0]), float(c[1]), yaw, ends[0] - ends[1], width, rms
@@ -445,7 +457,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
             if again is not None:
                 if BAR_KEEP_EXTENT and not ext.short and again[3] - length > BAR_LONGER_M:
-                    again = _ends_held_by_extent(again, np.array([cx, cy]), length, others)
+                    again = _ends_held_by_extent(sp, again, np.array([cx, cy]), length, t_m, others)
                 cx, cy, yaw, length, width, rms = again
     return Refined(cx, cy, t_m, wrap_half(yaw), length, width, rms, True)
 
