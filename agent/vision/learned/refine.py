@@ -27,10 +27,12 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   `_off_the_shadow`); the extent does not run onto another confident part's box (`_on_others`),
   and one at the shortest length holds the sides, not the ends (a faint cap); a rod's extent does
   not run where its middle is the bare table, a faint cap clipped at white still counts, and with
-  its cap already in the extent no darkened run past an end is searched; the extent and a rod's ends are searched within the family's size
-  tolerance (5 %, and half a millimetre more); a rod's end has one
-  colour inside it, the rod's, and an end disc facing the camera is not the table (`_no_disc`);
-  a bar's last pass asks for its colour inside each top edge; an end hidden by a neighbour is
+  its cap already in the extent no darkened run past an end is searched; the extent and a rod's
+  ends are searched within the family's size tolerance (5 %, and half a millimetre more); a rod's
+  end has one colour inside it, the rod's, and an end disc facing the camera is not the table
+  (`_no_disc`); a bar's last pass asks for its colour inside each top edge, and where it comes out
+  longer than the extent into a stretch not of its top's colour, the extent's end holds
+  (`_ends_held_by_extent`); an end hidden by a neighbour is
   completed from the free end (`complete_hidden_end`); a long part that moved far along a
   confident box's axis is measured again near it (`_moved_far`).
 """
@@ -102,14 +104,14 @@ EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs no
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SIZE_TOL = 0.05  # each part is within this share of its nominal size (the scene family's tolerance) ...
 LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are searched this much beyond it
-FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
-CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
 BAR_LONGER_M = 0.002  # ... where it is longer by more than this ...
 BAR_TOP_TOL = (4.0, 0.02)  # ... and the stretch past an end differs from the top's colour by more than this
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
+FAINT_CLIPPED = True  # a faint cap's middle clipped at white counts as shaded across ...
+CLIPPED_LEVEL = 254.0  # ... at this level or more in every channel (its lit side as white as a clipped light table)
 ROD_TABLE_ALWAYS = True  # a rod whose middle looks like its shadow still has its extent told from the bare table
 ROD_TABLE_MIDDLE = True  # a rod's extent sample whose middle line is the bare table (its colour, flat across) is not the rod
 SHADING_AT = 0.8  # a rod's shading is read at its middle and this share of its half width each side ...
