@@ -195,7 +195,11 @@ def test_part_handed_to_the_gripper_hangs_from_the_flange(arm):
     """A calibration target handed to the gripper (operator closes it) stays put on the flange
     when the TCP offset changes, and drops to the table when the gripper opens."""
     mock, r, c, io = arm
-    tcp = r.getActualTCPPose()
+    # the arm at rest, as the mock has it (the receive client's latest sample may be from before
+    # the fixture's move ended: a pose a few micrometres short, which the 1e-6 check below fails)
+    w = mock.control.world()
+    assert not w["moving"]
+    tcp = w["tcp_pose"]
     mock.control.place_part("target", "puck", [*tcp[:3], 0.0, 0.0, 0.0], location="gripper")
     assert wait_for(lambda: r.getDigitalOutState(G.close_output_bit), 2, what="gripper output closed with it")
     part = mock.control.part("target")
