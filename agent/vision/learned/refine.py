@@ -636,7 +636,7 @@ def _grown_dark(shadow: np.ndarray, flat: np.ndarray, core_n: int = 3, grow_n: i
 def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi: float, off_lo: float, z_m: float,
             nominal_L: float, window_m: float, colour_tol: float | None = None, rounded: bool = False,
             table_bgr: np.ndarray | None = None, weak_below: float = 1.0, others: tuple[Box, ...] = (),
-            table_colour: np.ndarray | None = None) -> Extent | None:
+            tells_shadow: bool = True) -> Extent | None:
     """Where along u both long sides (the lines at lateral offsets off_hi, off_lo on the plane z_m)
     show an edge: the part's extent (a_plus, a_minus from `c`, to the sample spacing). A rod cap's
     boundary, a highlight, or a neighbour touching an end is one strong edge across the part; the
@@ -686,20 +686,20 @@ def _extent(sp: EdgeSampler, c: np.ndarray, u: np.ndarray, v: np.ndarray, off_hi
         dark = shadow_like(col[0], table)
         if np.mean(dark[middle]) >= 0.5:
             dark[:] = False
-    elif table_bgr is not None or table_colour is not None:
+    elif table_bgr is not None:
         # the part's cast shadow has edges along both sides too: a sample that is the table's colour
         # darkened and flat across (a cylinder's top is shaded across its width) is not the part
-        # (`table_bgr`: None where the part's own middle looks so, then neither tells; the table's
-        # colour, `table_colour`, still tells the bare table and a faint cap)
-        table = table_bgr if table_bgr is not None else table_colour
+        # (`tells_shadow` False where the part's own middle looks so: then only the bare table and a
+        # faint cap are told by the table's colour)
+        table = table_bgr
         mid = 0.5 * (off_hi + off_lo)
         half = 0.5 * (off_hi - off_lo)
         lines = [base + (mid + f * half) * v for f in (0.0, -SHADING_AT, SHADING_AT)]
         col = sp.colours(np.concatenate(lines), z_m).reshape(3, n, 3)
         mid_col = col[0]
         flat = _flat_across(col[0], col[1], col[2], smooth=True)
-        if table_bgr is not None:
-            dark = _grown_dark(shadow_like(col[0], table_bgr), flat)
+        if tells_shadow:
+            dark = _grown_dark(shadow_like(col[0], table), flat)
         if ROD_TABLE_MIDDLE:
             # the bare table between the sides (its colour, flat across): not the rod, whatever edges
             # run beside it (a neighbour's rim crossing each side line past an end)
@@ -880,8 +880,9 @@ def refine_rod(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         ax_C = float((C[:2] - c) @ u)
         if it == 0 and use_extent:  # the extent from the silhouettes first: the network's centre can be far off along the axis
             s_lo, s_hi = _rod_silhouette_offsets(r, lat_C, Hc - r)
-            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True, table_bgr=shadow_of,
-                          weak_below=WEAK_CONTRAST, others=others, table_colour=table if ROD_TABLE_ALWAYS else None)  # with none, the ends are searched near the network's centre
+            ext = _extent(sp, c, u, v, s_hi, s_lo, r, nominal_L, EXTENT_SIDE_M["rod"], rounded=True,
+                          table_bgr=table if (tells_shadow or ROD_TABLE_ALWAYS) else None, tells_shadow=tells_shadow,
+                          weak_below=WEAK_CONTRAST, others=others)  # with none, the ends are searched near the network's centre
             if ext is not None:
                 c = c + 0.5 * (ext.plus_m + ext.minus_m) * u
                 ax_C = float((C[:2] - c) @ u)
