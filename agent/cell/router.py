@@ -106,8 +106,34 @@ def _publish(keys: list[str]) -> list[Grant]:
     # The egress declare_subscriber is not optional: a client's declared Publisher filters on the
     # subscribers the router tells it about (write-side filtering). Without it, the first sample
     # goes out and every later one is silently dropped by the publisher itself (zenoh 1.10.2).
+    # `tell_publishers` widens it to the readers' wider key expressions (a recorder's c/**).
     return [("publish", ["put", "delete"], ["ingress"], keys),
             ("publish-matching", ["declare_subscriber"], ["egress"], keys)]
+
+
+def tell_publishers(grants: dict[str, list[Grant]]) -> dict[str, list[Grant]]:
+    """Each identity's publish-matching grant also lets through the declarations of every
+    subscription another identity of the same router may declare that intersects what it publishes
+    without being inside it: the recorder's, the monitor's and the operator's `pickcell/<cell>/**`
+    for vision/**. The router forwards a subscriber's declaration with the subscriber's own key
+    expression; an ACL rule passes it only when the rule's key expressions include it. Without this,
+    a cell-wide reader (`pickcell record`, the operator page, the ROS 2 bridge) with no other
+    subscriber on a key got the publisher's first sample and nothing after it, whichever started
+    first (zenoh 1.10.2, measured: tests/deploy/test_record_ros2_acl.py)."""
+    from zenoh import KeyExpr
+
+    readers = [k for gs in grants.values() for (name, _m, _f, keys) in gs if name == "subscribe" for k in keys]
+    out: dict[str, list[Grant]] = {}
+    for cn, gs in grants.items():
+        published = [KeyExpr(k) for (name, _m, _f, keys) in gs if name == "publish" for k in keys]
+        wider = []
+        for r in dict.fromkeys(readers):
+            rk = KeyExpr(r)
+            if any(rk.intersects(p) for p in published) and not any(p.includes(rk) for p in published):
+                wider.append(r)
+        out[cn] = [(name, m, f, keys + [w for w in wider if w not in keys]) if name == "publish-matching"
+                   else (name, m, f, keys) for (name, m, f, keys) in gs]
+    return out
 
 
 def _serve(keys: list[str]) -> list[Grant]:  # declare a queryable, get its queries, reply
@@ -266,8 +292,8 @@ def cell_router_config(cell_id: str, certs_dir: Path, listen: Sequence[str] = ("
     for the link to it (CN `router.<plant_id>`). Certificates are read from `certs_dir` (the
     layout of deploy/make-certs.sh)."""
     acl = _Acl()
-    for role in roles:
-        acl.add(identity_cn(role, cell_id), role_grants(role, cell_id))
+    for cn, grants in tell_publishers({identity_cn(r, cell_id): role_grants(r, cell_id) for r in roles}).items():
+        acl.add(cn, grants)
     if connect:
         k = crossing_keys(cell_id)
         acl.add(identity_cn("router", plant_id), link_grants(k["up"], k["down"], k["up_alive"], k["down_alive"]))
@@ -282,14 +308,17 @@ def plant_router_config(cell_ids: Sequence[str], certs_dir: Path,
     reads the crossing keys of every cell."""
     if not cell_ids:
         raise ConfigError("a plant router needs at least one --cell")
-    acl = _Acl()
+    grants: dict[str, list[Grant]] = {}
     monitor: list[Grant] = []
     for cell in cell_ids:
         k = crossing_keys(cell)
-        acl.add(identity_cn("router", cell), link_grants(k["down"], k["up"], k["down_alive"], k["up_alive"]))
-        acl.add(identity_cn("amr", cell), role_grants("amr", cell))
+        grants[identity_cn("router", cell)] = link_grants(k["down"], k["up"], k["down_alive"], k["up_alive"])
+        grants[identity_cn("amr", cell)] = role_grants("amr", cell)
         monitor += _subscribe(k["up"] + k["down"]) + _watch(k["up_alive"])
-    acl.add(identity_cn("monitor", plant_id), monitor)
+    grants[identity_cn("monitor", plant_id)] = monitor
+    acl = _Acl()
+    for cn, gs in tell_publishers(grants).items():
+        acl.add(cn, gs)
     return _router_conf(listen, (), certs_dir, acl)
 
 

@@ -80,6 +80,42 @@ def _allowed(conf: dict, message: str, flow: str, key: str) -> set[str]:
             and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in rules[rid]["key_exprs"])}
 
 
+@pytest.mark.parametrize("make", [
+    lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"]),
+    lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"], connect=["tls/plant:7447"]),
+    lambda: plant_router_config(["cell-7", "cell-8"], Path("/c"), ["tls/127.0.0.1:1"]),
+], ids=["cell", "cell-with-plant", "plant"])
+def test_every_publisher_is_told_of_every_subscriber_that_may_read_it(make):
+    """A declared publisher sends only to subscribers it has been told of (write-side filtering),
+    so every key expression an identity may subscribe to must pass, as a declaration, to every
+    identity publishing something it intersects. (What else passes is the declarations' key
+    expressions of the same cell: a rule on pickcell/<cell>/** includes every key below it.)"""
+    import zenoh
+
+    conf = make()
+    acl = conf["access_control"]
+    rules = {r["id"]: r for r in acl["rules"]}
+
+    def keys_of(subject: str, message: str, flow: str) -> list[str]:
+        return [k for pol in acl["policies"] if subject in pol["subjects"] for rid in pol["rules"]
+                if message in rules[rid]["messages"] and flow in rules[rid]["flows"] for k in rules[rid]["key_exprs"]]
+
+    subjects = [s for pol in acl["policies"] for s in pol["subjects"]]
+    subscribed = {k for s in subjects for k in keys_of(s, "declare_subscriber", "ingress")}
+    checked = 0
+    for s in subjects:
+        published = [zenoh.KeyExpr(k) for k in keys_of(s, "put", "ingress")]
+        if s.startswith("router."):
+            continue  # a router link: routers route on declarations, they do not filter on them
+        for k in subscribed:
+            if any(zenoh.KeyExpr(k).intersects(p) for p in published):
+                assert s in _allowed(conf, "declare_subscriber", "egress", k), (s, k)
+                checked += 1
+    assert checked >= (2 if "cell-8" in str(conf) else 4)
+    if "cell-8" not in str(conf):  # a recorder's pickcell/<cell>/** is what vision is told of
+        assert "vision.cell-7" in _allowed(conf, "declare_subscriber", "egress", "pickcell/cell-7/**")
+
+
 @pytest.mark.parametrize("action", ["clear-attention", "pause", "unlock-protective-stop"])
 def test_operator_actions_are_served_by_robot_and_asked_by_operator_only(action):
     """operator/** : the robot identity serves it, only operator.<cell> may ask, and it does not

@@ -89,6 +89,44 @@ def test_the_record_identity_records_the_cell_and_its_tokens(cell_router, certs)
 
         try:
             wait_for(seen, 15, interval_s=0.05, what="frames and the vision token at the recorder")
+            last = [900_000 + i for i in range(10)]  # and every frame after the first, not only the first
+            for seq in last:
+                vision.publish(keys.detections_key(CELL), frame(seq), reliable=True)
+
+            def all_seen() -> bool:
+                while not tap.queue.empty():
+                    got.append(tap.queue.get())
+                seqs = {DetectionFrame.model_validate_json(e.data).seq for e in got if e.key.endswith("/detections")}
+                return seqs.issuperset(last)
+
+            wait_for(all_seen, 15, what="every later frame at the recorder")
         finally:
             token.undeclare()
             tap.close()
+
+
+@pytest.mark.parametrize("reader", ["record", "monitor", "operator", "ros2"])
+@pytest.mark.parametrize("first", ["reader", "publisher"])
+def test_a_cell_wide_reader_gets_every_frame_no_one_else_reads(cell_router, certs, reader, first):
+    """The readers of `pickcell/<cell>/**` alone on vision's frames (no robot agent): every frame
+    reaches them, whichever of the two declared first. A declared publisher drops what no subscriber
+    it has been told of would get, and the router tells it of a subscriber only where the ACL lets
+    that subscriber's key expression through (agent.cell.router.tell_publishers)."""
+    d = certs["cell1"]
+    key = keys.detections_key(CELL)
+    with client(cell_router, d, reader) as rd, client(cell_router, d, "vision") as vision:
+        if first == "publisher":
+            vision.publish(key, frame(0), reliable=True)  # declares vision's publisher before the reader
+        seqs: set[int] = set()
+        h = rd.subscribe_keyed(f"pickcell/{CELL}/**",
+                               lambda k, b: k == key and seqs.add(DetectionFrame.model_validate_json(b).seq))
+        n = iter(range(1, 1_000_000))
+        wait_for(lambda: vision.publish(key, frame(next(n)), reliable=True) or seqs, 15, interval_s=0.05,
+                 what=f"the first frame at {reader}")
+        later = [900_000 + i for i in range(20)]
+        for seq in later:
+            vision.publish(key, frame(seq), reliable=True)
+        try:
+            wait_for(lambda: seqs.issuperset(later), 15, what=f"every later frame at {reader}")
+        finally:
+            h.undeclare()
