@@ -21,10 +21,13 @@ class Registers:
         self.offset = 0
         self.op_id = 0  # async operation id, bits 24-30 of the progress word
         self.write_count = 0  # progress word writes, bits 16-22
+        # how often the client wrote each input int register (the same command again counts); never
+        # reset, so a script's "written since I started" survives a clear
+        self.in_int_writes = [0] * N_REGISTERS
         self.clear()
 
     def clear(self) -> None:
-        """Every register zero (the offset and the progress counters stay)."""
+        """Every register zero (the offset, the progress counters and the write counts stay)."""
         self.in_int = [0] * N_REGISTERS
         self.in_dbl = [0.0] * N_REGISTERS
         self.out_int = [0] * N_REGISTERS
@@ -51,6 +54,7 @@ class Registers:
             if name.startswith("input_int_register_"):
                 i = int(name.rsplit("_", 1)[1])
                 self.in_int[i] = int(val)  # type: ignore[call-overload]
+                self.in_int_writes[i] += 1
                 self.values[name] = int(val)  # type: ignore[call-overload]
                 command_written = command_written or i == self.offset
             elif name.startswith("input_double_register_"):
@@ -62,6 +66,11 @@ class Registers:
     @property
     def command(self) -> int:
         return self.in_int[self.offset]
+
+    @property
+    def command_writes(self) -> int:
+        """How many times the client has written the command register (the script's offset)."""
+        return self.in_int_writes[self.offset]
 
     def int_arg(self, k: int) -> int:
         return self.in_int[self.offset + k]

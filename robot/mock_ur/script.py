@@ -72,6 +72,13 @@ class ControlScript:
     def restart(self, reg_off: int, path: list[PathLeg]) -> None:
         """A new program at register offset `reg_off`, with the path injected into it."""
         self.regs.restart(reg_off)
+        # The command the last program was stopped with (stopScript's 255) is still in the register
+        # until the client's clear lands, and the clear and the new program come on two sockets. A
+        # real controller takes far longer to start a program than the client takes to clear; the
+        # mock starts one within a cycle, so it runs only a command written after the start. (It
+        # ran the stale 255 once in about 300 movePath calls under load: the program stopped 4 ms
+        # after it started and ur_rtde, which waits for PLAYING with no timeout, hung.)
+        self.stale_writes = self.regs.command_writes
         self.executing = False  # a regular command ran; waiting for the clear
         self.sync_busy = False  # a blocking command's motion runs; done when it ends
         self.path = path
@@ -89,6 +96,8 @@ class ControlScript:
             return
         regs = self.regs
         cmd = regs.command
+        if cmd != C.NO_CMD and regs.command_writes == self.stale_writes:
+            return  # the previous program's
         if cmd == C.NO_CMD:
             if self.executing or regs.state != READY:
                 self.executing = False
