@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -29,6 +31,60 @@ def pickcell_cmd() -> list[str]:
 # condition holds. The suite runs 4 workers on 2 cores beside Chromium, torch and real-time mocks, so
 # each deadline gets this margin over what the wait takes on a quiet machine.
 DEADLINE_SCALE = 3.0
+
+
+# pytest-timeout's signal handler is Python: it cannot run while a test's main thread is inside a
+# C++ call that holds the GIL (ur_rtde's blocking calls do; movePath waits with no timeout for the
+# program to run). faulthandler's watchdog is a native thread: past this it writes every thread's
+# stack and ends the worker, so one hang costs minutes, not the CI run (xdist reports the test as
+# crashed and goes on with a new worker). pytest has fd 2 captured by then, so the stacks go to a
+# file per worker, which the summary at the end prints.
+HARD_TIMEOUT_S = float(os.environ.get("PICKCELL_TEST_HARD_TIMEOUT_S", "420"))
+HANG_DIR = Path(os.environ.get("PICKCELL_TEST_HANG_DIR", Path(tempfile.gettempdir()) / "pickcell-test-hangs"))
+_hang_log = None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    global _hang_log
+    if _hang_log is None:
+        HANG_DIR.mkdir(exist_ok=True)
+        _hang_log = (HANG_DIR / f"{os.getpid()}.log").open("w")
+    _hang_log.seek(0)
+    _hang_log.truncate()
+    _hang_log.write(f"{item.nodeid} ran past {HARD_TIMEOUT_S:.0f} s (the worker was ended):\n")
+    _hang_log.flush()
+    faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True, file=_hang_log)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+        _hang_log.seek(0)
+        _hang_log.truncate()
+
+
+def pytest_unconfigure(config):
+    if _hang_log is not None:
+        _hang_log.close()
+        with contextlib.suppress(OSError):
+            path = Path(_hang_log.name)
+            if path.stat().st_size == 0:
+                path.unlink()
+
+
+def pytest_sessionstart(session):
+    session.config._pickcell_start_s = time.time()
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    start_s = getattr(config, "_pickcell_start_s", None)
+    if start_s is None or hasattr(config, "workerinput"):
+        return
+    for log in sorted(HANG_DIR.glob("*.log")) if HANG_DIR.is_dir() else []:
+        with contextlib.suppress(OSError):
+            if log.stat().st_mtime >= start_s and log.stat().st_size > 0:
+                terminalreporter.write_sep("=", "a test the hard timeout ended")
+                terminalreporter.write_line(log.read_text(errors="replace"))
 
 
 def wait_for(cond: Callable[[], object], timeout_s: float = 10.0, interval_s: float = 0.01, what: str = "condition"):
