@@ -92,6 +92,12 @@ class WorkspaceLocator:
         params.cornerRefinementWinSize = 4
         params.cornerRefinementMinAccuracy = 0.01
         params.cornerRefinementMaxIterations = 50
+        # How much darker than its neighbourhood a pixel must be to start a marker's contour (OpenCV's
+        # default 7 grey levels). At 7, a marker seen small and skewed in a corner of the view was
+        # sometimes not a candidate at all (its black square split into pieces): 7 of 2000 rendered
+        # scenes lost one of the four markers, so every part in them. At 15: none, and no false id
+        # (at 12: 1; 20: none). Only the candidates change: the bits and corners are read as before.
+        params.adaptiveThreshConstant = 15
         self.detector = cv2.aruco.ArucoDetector(dictionary, params)
         self.plane_xy = {m.id: (m.x_m, m.y_m) for m in self.ws.markers}
         self.K = cfg.camera.camera_matrix()

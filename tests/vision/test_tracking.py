@@ -129,8 +129,8 @@ def test_markers_tracked_refound_and_lost():
     fresh = WorkspaceLocator(cfg, track=False).locate(img1)
     np.testing.assert_allclose(p1.T_camera_workspace, fresh.T_camera_workspace, atol=1e-6)
     assert pose_err_m(p1, T1) < 0.002
-    # moved 50 mm (~80 px): the markers are lost near their old places -> full search
-    T2 = _moved(T0, dx_m=0.05)
+    # moved 80 mm (~130 px, more than a marker's side): lost near their old places -> full search
+    T2 = _moved(T0, dx_m=0.08)
     p2 = loc.locate(render(cfg, scene, 3, T2)[0])
     assert loc.stats.full_searches == 2 and pose_err_m(p2, T2) < 0.002
     # no markers at all: no pose (and the next frame searches in full again)

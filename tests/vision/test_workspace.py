@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agent.vision.camera.synthetic import random_scene, render_scene
 from agent.vision.evaluate import evaluate_synthetic
@@ -53,3 +54,27 @@ def test_one_marker_missing_of_five_and_too_few_markers():
     three = parse_config(data3, "<test>")
     pipe = Pipeline(three)
     assert pipe.measure(img) == [] and pipe.last_pose is None
+
+
+@pytest.mark.parametrize("seed,scene,lost_id", [(37, 1, 3), (37, 15, 1), (30, 84, 0), (36, 44, 3)])
+def test_a_small_skewed_marker_is_a_candidate(seed, scene, lost_id):
+    """Rendered bin scenes where OpenCV's default threshold constant (7) lost one marker (its black
+    square not a candidate), and so every part: all four are found, at the true pose."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.workspace import WorkspaceLocator
+    from schemas.config import load_config
+    from tests.conftest import REPO
+
+    import cv2
+
+    cfg = load_config(REPO / "config" / "bin.example.toml")
+    img, truth = render_random(cfg, np.random.default_rng([seed, scene]))
+    loc = WorkspaceLocator(cfg, track=False)
+    default = cv2.aruco.ArucoDetector(loc.detector.getDictionary(), cv2.aruco.DetectorParameters())
+    _, ids, _ = default.detectMarkers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    assert lost_id not in ids.ravel().tolist()  # the case: the defaults lose this one
+    assert sorted(loc._detect(img)) == [0, 1, 2, 3]
+    pose = loc.locate(img)
+    assert pose is not None  # where the camera is, in the workspace (= the render's table) frame
+    camera_m = np.linalg.inv(pose.T_camera_workspace)[:3, 3]
+    assert np.linalg.norm(camera_m - np.asarray(truth.T_table_camera, float)[:3, 3]) < 0.002
