@@ -113,7 +113,7 @@ def _publish(keys: list[str]) -> list[Grant]:
 
 def tell_publishers(grants: dict[str, list[Grant]]) -> dict[str, list[Grant]]:
     """Each identity's publish-matching grant also lets through the declarations of every
-    subscription another identity of the same router may declare that intersects what it publishes
+    subscription any identity of the same router may declare that intersects what it publishes
     without being inside it: the recorder's, the monitor's and the operator's `pickcell/<cell>/**`
     for vision/**. The router forwards a subscriber's declaration with the subscriber's own key
     expression; an ACL rule passes it only when the rule's key expressions include it. Without this,
