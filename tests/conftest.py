@@ -50,8 +50,7 @@ def pytest_runtest_protocol(item, nextitem):
     if _hang_log is None:
         HANG_DIR.mkdir(exist_ok=True)
         _hang_log = (HANG_DIR / f"{os.getpid()}.log").open("w")
-    _hang_log.seek(0)
-    _hang_log.truncate()
+    # the file is empty here: new, or emptied after the last test
     _hang_log.write(f"{item.nodeid} ran past {HARD_TIMEOUT_S:.0f} s (the worker was ended):\n")
     _hang_log.flush()
     faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True, file=_hang_log)

@@ -80,12 +80,15 @@ def _allowed(conf: dict, message: str, flow: str, key: str) -> set[str]:
             and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in rules[rid]["key_exprs"])}
 
 
-@pytest.mark.parametrize("make", [
-    lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"]),
-    lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"], connect=["tls/plant:7447"]),
-    lambda: plant_router_config(["cell-7", "cell-8"], Path("/c"), ["tls/127.0.0.1:1"]),
+CELL_WIDE = ("vision.cell-7", "pickcell/cell-7/**")  # a recorder's subscription, which vision must be told of
+
+
+@pytest.mark.parametrize("make,min_checked,told", [
+    (lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"]), 4, CELL_WIDE),
+    (lambda: cell_router_config("cell-7", Path("/c"), ["tls/127.0.0.1:1"], connect=["tls/plant:7447"]), 4, CELL_WIDE),
+    (lambda: plant_router_config(["cell-7", "cell-8"], Path("/c"), ["tls/127.0.0.1:1"]), 2, None),
 ], ids=["cell", "cell-with-plant", "plant"])
-def test_every_publisher_is_told_of_every_subscriber_that_may_read_it(make):
+def test_every_publisher_is_told_of_every_subscriber_that_may_read_it(make, min_checked, told):
     """A declared publisher sends only to subscribers it has been told of (write-side filtering),
     so every key expression an identity may subscribe to must pass, as a declaration, to every
     identity publishing something it intersects. (What else passes is the declarations' key
@@ -104,16 +107,16 @@ def test_every_publisher_is_told_of_every_subscriber_that_may_read_it(make):
     subscribed = {k for s in subjects for k in keys_of(s, "declare_subscriber", "ingress")}
     checked = 0
     for s in subjects:
-        published = [zenoh.KeyExpr(k) for k in keys_of(s, "put", "ingress")]
         if s.startswith("router."):
             continue  # a router link: routers route on declarations, they do not filter on them
+        published = [zenoh.KeyExpr(k) for k in keys_of(s, "put", "ingress")]
         for k in subscribed:
             if any(zenoh.KeyExpr(k).intersects(p) for p in published):
                 assert s in _allowed(conf, "declare_subscriber", "egress", k), (s, k)
                 checked += 1
-    assert checked >= (2 if "cell-8" in str(conf) else 4)
-    if "cell-8" not in str(conf):  # a recorder's pickcell/<cell>/** is what vision is told of
-        assert "vision.cell-7" in _allowed(conf, "declare_subscriber", "egress", "pickcell/cell-7/**")
+    assert checked >= min_checked
+    if told is not None:
+        assert told[0] in _allowed(conf, "declare_subscriber", "egress", told[1])
 
 
 @pytest.mark.parametrize("action", ["clear-attention", "pause", "unlock-protective-stop"])

@@ -60,12 +60,12 @@ def test_one_marker_missing_of_five_and_too_few_markers():
 def test_a_small_skewed_marker_is_a_candidate(seed, scene, lost_id):
     """Rendered bin scenes where OpenCV's default threshold constant (7) lost one marker (its black
     square not a candidate), and so every part: all four are found, at the true pose."""
+    import cv2
+
     from agent.vision.camera.scene import render_random
     from agent.vision.workspace import WorkspaceLocator
     from schemas.config import load_config
     from tests.conftest import REPO
-
-    import cv2
 
     cfg = load_config(REPO / "config" / "bin.example.toml")
     img, truth = render_random(cfg, np.random.default_rng([seed, scene]))
