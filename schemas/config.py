@@ -180,10 +180,13 @@ class DetectorConfig(Section):
     `kind = "hsv"` (the default) is the colour detector, tuned by the px fields below; `kind = "learned"`
     runs the rotated-box network of `model` (an ONNX file, path relative to the config file) on the
     rectified workspace image, keeping boxes scoring at least `min_score` after rotated NMS at `nms_iou`.
+    `ends_model` (optional, learned only): the end-check network (`pickcell train ends`) that checks
+    each long part's measured ends and axis, and has it measured again where they disagree.
     """
 
     kind: Literal["hsv", "learned"] = "hsv"
     model: str | None = None
+    ends_model: str | None = None
     min_score: float = Field(default=0.5, ge=0, le=1)
     nms_iou: float = Field(default=0.3, gt=0, le=1)
 

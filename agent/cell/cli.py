@@ -596,6 +596,21 @@ def train_detector(
                        budget_min=budget_min)
 
 
+@train_app.command("ends")
+def train_ends(
+    out: Annotated[Path, typer.Option("--out", "-o", help="The ONNX file to write (its card <out>.md beside it).")],
+    config: ConfigOpt = None,
+    images: Annotated[int, typer.Option(help="Rendered training scenes.")] = 2400,
+    epochs: Annotated[int, typer.Option(help="Passes over their crops.")] = 15,
+    seed: Annotated[int, typer.Option(help="Seed of the scenes, the perturbations and the weights.")] = 0,
+    eval_images: Annotated[int, typer.Option("--eval-images", help="Held-out scenes for the model card.")] = 300,
+) -> None:
+    """Render scenes, train the end check of the learned detector, export ONNX, evaluate held out, write its card."""
+    from agent.vision.ends_cmd import run_train_ends
+
+    run_train_ends(config, out, images=images, epochs=epochs, seed=seed, eval_images=eval_images)
+
+
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit code 2."""
     try:

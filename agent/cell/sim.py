@@ -113,10 +113,11 @@ class Cell:
 
 def _absolute_model_path(base: dict[str, Any], config_path: Path) -> None:
     """The cells' configs are written into the work folder: a model path relative to the config
-    file given (`[detector] model`, the learned detector's) must become absolute first."""
+    file given (`[detector] model` and `ends_model`, the learned detector's) must become absolute first."""
     det = base.get("detector")
-    if isinstance(det, dict) and isinstance(det.get("model"), str) and not Path(det["model"]).is_absolute():
-        det["model"] = str((Path(config_path).resolve().parent / det["model"]).resolve())
+    for key in ("model", "ends_model"):
+        if isinstance(det, dict) and isinstance(det.get(key), str) and not Path(det[key]).is_absolute():
+            det[key] = str((Path(config_path).resolve().parent / det[key]).resolve())
 
 
 def cell_config_text(base: dict[str, Any], *, cell_id: str, host: str, endpoints: list[str],

@@ -312,7 +312,8 @@ def evaluate_learned(cfg, *, synthetic: int | None = None, seed: int = 1, datase
     else:
         res = score_scenes(cfg, dataset_scenes(cfg, dataset), detect, cell_score)
         source = str(dataset)
-    return {"mode": "workspace", "detector": "learned", "model": cfg.detector.model, "source": source,
+    return {"mode": "workspace", "detector": "learned", "model": cfg.detector.model,
+            "ends_model": cfg.detector.ends_model, "source": source,
             "min_score": cell_score, "ap_min_score": ap_score, **res,
             "seed001": {"table1_ap": dict(zip((f"{t:.1f}" for t in SCORE_THRESHOLDS), SEED_TABLE1, strict=True)),
                         "position_err_m": dict(zip(("mean", "max"), SEED_POSE["position_err_m"], strict=True)),
@@ -325,7 +326,8 @@ def _f(v, fmt: str = "{:.3f}") -> str:
 
 
 def format_learned(res: dict) -> str:
-    lines = [f"pickcell eval: {res['source']}, mode workspace, learned detector {res['model']}",
+    ends = f", end check {res['ends_model']}" if res.get("ends_model") else ", no end check"
+    lines = [f"pickcell eval: {res['source']}, mode workspace, learned detector {res['model']}{ends}",
              f"  objects {res['objects']} in {res['images']} scenes; at the cell's min_score {res['min_score']}: "
              f"found {res['found']}, missed {res['missed']}, false {res['false']} "
              f"(duplicates {res['duplicates']}), class confusions {res['confused']}",

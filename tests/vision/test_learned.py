@@ -28,6 +28,13 @@ def cfg():
     return load_config(BIN_CONFIG)
 
 
+def _edges_only(cfg, **detector):
+    """The config without the end check (`[detector] ends_model`): the edge refinement's own result."""
+    out = cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"ends_model": None, **detector})})
+    out._source_path = cfg._source_path
+    return out
+
+
 def _true_boxes(truth, C: np.ndarray) -> list[Box]:
     """The parts' true boxes as the network sees them on the rectified plane z = 0: each top (a
     rod's axis) pushed out from the camera's foot by its parallax, its size grown with it."""
@@ -449,8 +456,7 @@ def test_a_rods_silhouettes_do_not_pair_across_the_table_or_a_shadow(cfg, monkey
     from agent.vision.learned.detector import LearnedDetector
     from agent.vision.workspace import WorkspaceLocator
 
-    det = LearnedDetector(cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"min_score": 0.3})}),
-                          WorkspaceLocator(cfg))
+    det = LearnedDetector(_edges_only(cfg, min_score=0.3), WorkspaceLocator(cfg))
 
     def error_at(seed: int, i: int, at: tuple[float, float]) -> float:
         img, truth = render_random(cfg, np.random.default_rng([seed, i]))
@@ -497,11 +503,12 @@ def test_a_black_rod_is_not_moved_off_itself_onto_the_table_beside_it(cfg, monke
 
 @pytest.fixture(scope="module")
 def shipped(cfg):
-    """The learned detector with the shipped model, at the cell's min_score."""
+    """The learned detector with the shipped model, at the cell's min_score, its edges alone
+    (without the end check, which tests/vision/test_ends.py tests)."""
     from agent.vision.learned.detector import LearnedDetector
     from agent.vision.workspace import WorkspaceLocator
 
-    return LearnedDetector(cfg, WorkspaceLocator(cfg))
+    return LearnedDetector(_edges_only(cfg), WorkspaceLocator(cfg))
 
 
 def _error_at(cfg, det, seed: int, i: int, label: str, at: tuple[float, float]) -> float:

@@ -3,7 +3,7 @@
 One thread (OpenCV and onnxruntime), 1280x720 frames of the scene family (`agent.vision.camera.scene`):
 a few scenes in turn, each a stream of frames that differ by sensor noise (a fixed camera). Per
 frame: the whole `Pipeline.process` (markers, rectification, inference, decoding and NMS,
-refinement, pose, filter) three ways: the markers tracked and everything after them on every
+refinement and its end check, pose, filter) three ways: the markers tracked and everything after them on every
 frame (the issue's figure), every stage on every frame (`track=False`: a full marker search too),
 and tracked (a frame whose rectified workspace did not change reuses the last measurements); then
 each stage on its own; the seed's bare HSV pipeline on the same
@@ -111,7 +111,7 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
         n_det = len(pipe.process(Frame(image_bgr=stream[-1], seq=10**6, stamp_ns=10**6, source="bench")).detections)
         # the stages, one by one, on the same frames
         st: dict[str, list[float]] = {k: [] for k in ("markers", "rectification", "inference", "decoding + NMS",
-                                                       "refinement + pose")}
+                                                       "refinement + pose", "of which the end check")}
         pipe.reset()
         for img in stream:
             t0 = time.perf_counter()
@@ -125,10 +125,13 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
             t3 = time.perf_counter()
             boxes = nms(decode(y, det.grid, det.model.stride, len(det.specs), cfg.detector.min_score), cfg.detector.nms_iou)
             t4 = time.perf_counter()
+            ends_s = det.ends.seconds if det.ends is not None else 0.0
             det.refine_boxes(img, pose.T_camera_workspace, boxes)
             t5 = time.perf_counter()
-            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=False):
                 st[k].append(dt)
+            if det.ends is not None:
+                st["of which the end check"].append(det.ends.seconds - ends_s)
         print(f"learned detector ({cfg.camera.width}x{cfg.camera.height}, 1 thread, {len(stream)} frames of "
               f"{scenes} scenes, fixed camera, ~{n_det} parts in the last frame); ratio = / seed p50:")
         print(f"{'case':52s} {'p50 ms':>9s} {'p99 ms':>8s} {'frames/s':>9s} {'ratio':>8s}")

@@ -18,6 +18,7 @@ import numpy as np
 
 from agent.vision.learned import kernels
 from agent.vision.learned.decode import Box, decode, nms
+from agent.vision.learned.ends import EndsCheck, EndsModel
 from agent.vision.learned.rectify import Rectifier, project_workspace
 from agent.vision.learned.refine import EdgeSampler, Refined, refine
 from agent.vision.learned.runner import OnnxModel
@@ -70,6 +71,9 @@ class LearnedDetector:
         self.cfg = cfg
         self.locator = locator
         self.model = OnnxModel.load(cfg.resolve_path(cfg.detector.model), cfg)
+        self.ends: EndsCheck | None = None
+        if cfg.detector.ends_model is not None:
+            self.ends = EndsCheck(EndsModel.load(cfg.resolve_path(cfg.detector.ends_model), cfg))
         kernels.warm_up()  # the refinement's compiled loops: built (or read from their cache) now, not on a frame
         self.grid = self.model.grid
         self.rectifier = Rectifier(cfg, self.grid)
@@ -127,7 +131,10 @@ class LearnedDetector:
         found = []
         for i, b in enumerate(boxes):
             spec = self.specs[b.class_index]
-            r = refine(sp, b, spec, tuple(boxes[:i] + boxes[i + 1:]))
+            others = tuple(boxes[:i] + boxes[i + 1:])
+            r = refine(sp, b, spec, others)
+            if self.ends is not None:
+                r = self.ends.check(sp, r, spec, others)
             found.append(self._measurement(b, r, spec, sp, T_camera_workspace))
         return found
 

@@ -1137,6 +1137,17 @@ def complete_hidden_end(out: Refined, nominal_length_m: float, others: tuple[Box
                    out.refined)
 
 
+def remeasure_long(sp: EdgeSampler, spec: ObjectSpec, x_m: float, y_m: float, yaw_rad: float, length_m: float,
+                   width_m: float, others: tuple[Box, ...] = ()) -> Refined | None:
+    """A long part measured again on its edges from a pose known to within a millimetre or two
+    (the end check's, `ends`): narrow windows, the ends searched near it (no extent)."""
+    if spec.resolved_shape == "rod":
+        return refine_rod(sp, x_m, y_m, yaw_rad, length_m, width_m, spec.height_m, spec.width_m,
+                          windows=ROD_NARROW_WIN_M, others=others, use_extent=False)
+    nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
+    return refine_box(sp, x_m, y_m, yaw_rad, length_m, width_m, spec.thickness_m, nominal, others, use_extent=False)
+
+
 def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] = ()) -> Refined:
     """The part measured on the image; the network's box (parallax removed) if the edges fail.
     `others`: the frame's other boxes (a long part's end hidden by one is completed)."""
