@@ -33,7 +33,7 @@ def run_train_ends(config: Path | None, out: Path, images: int = 2400, epochs: i
         import torch
     except ImportError:
         raise PickcellError("training needs torch: pip install -e '.[train]' (torch==2.13.0, onnx)") from None
-    from agent.vision.learned.ends import EndsModel, long_classes
+    from agent.vision.learned.ends import ACROSS_SAMPLES, ALONG_SAMPLES, EndsModel, long_classes
     from agent.vision.learned.ends_train import (
         count_macs,
         end_samples,
@@ -76,18 +76,22 @@ def run_train_ends(config: Path | None, out: Path, images: int = 2400, epochs: i
     hc, ht, hl = end_samples(cfg, HELD_OUT_SEED_BASE + seed, eval_images, workers, progress=bar.update)
     bar.close()
     model = EndsModel.load(out, cfg)
-    pred = np.concatenate([model.predict(hc[hl == k], k) for k in range(len(classes))])
+    pred = np.concatenate([model.predict(hc[hl == k], k) if np.any(hl == k) else np.zeros((0, 2))
+                           for k in range(len(classes))])
     truth = np.concatenate([ht[hl == k] for k in range(len(classes))])
     order = np.concatenate([np.full(int((hl == k).sum()), k) for k in range(len(classes))])
     err_mm = np.abs(pred - truth) * 1e3
     t1 = time.perf_counter()
     reps = 50
+    two = np.zeros((2, ACROSS_SAMPLES, ALONG_SAMPLES, 3), np.uint8)
     for _ in range(reps):
-        model.predict(hc[:2], int(hl[0]))
+        model.predict(two, 0)
     call_ms = 1e3 * (time.perf_counter() - t1) / reps
     t_eval = time.monotonic() - t0
 
     def stats(e: np.ndarray) -> dict:
+        if len(e) == 0:  # no long part in full view in the held-out scenes
+            return {"mean": None, "p99": None, "max": None}
         return {"mean": float(e.mean()), "p99": float(np.percentile(e, 99)), "max": float(e.max())}
 
     per_class = {name: {"crops": int((order == k).sum()), "along_mm": stats(err_mm[order == k, 0]),
@@ -139,11 +143,15 @@ def write_ends_card(path: Path, model_path: Path, c: dict) -> None:
         "| class | crops | along mean | along p99 | along max | across mean | across p99 | across max |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    def row(name: str, n: int, a: dict, b: dict) -> str:
+        cells = [_mm(a[k]) for k in ("mean", "p99", "max")] + [_mm(b[k]) for k in ("mean", "p99", "max")]
+        return f"| {name} | {n} | " + " | ".join(cells) + " |"
+
     for name, r in h["per_class"].items():
-        a, b = r["along_mm"], r["across_mm"]
-        lines.append(f"| {name} | {r['crops']} | {a['mean']:.2f} | {a['p99']:.2f} | {a['max']:.2f} | {b['mean']:.2f} | "
-                     f"{b['p99']:.2f} | {b['max']:.2f} |")
-    a, b = h["along_mm"], h["across_mm"]
-    lines += [f"| all | {c['eval_crops']} | {a['mean']:.2f} | {a['p99']:.2f} | {a['max']:.2f} | {b['mean']:.2f} | "
-              f"{b['p99']:.2f} | {b['max']:.2f} |", ""]
+        lines.append(row(name, r["crops"], r["along_mm"], r["across_mm"]))
+    lines += [row("all", c["eval_crops"], h["along_mm"], h["across_mm"]), ""]
     path.write_text("\n".join(lines))
+
+
+def _mm(v: float | None) -> str:
+    return "–" if v is None else f"{v:.2f}"
