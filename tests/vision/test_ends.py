@@ -57,6 +57,28 @@ def test_agreement_is_within_the_tolerances_at_both_ends():
     assert not agrees(np.array([[0.0, 0.0], [0.0, -0.0021]]))
 
 
+def test_only_rods_are_checked_and_an_unrefined_box_is_left_alone(cfg):
+    """A bar, a puck, or a rod whose edges failed (the network's box reported) go back as they
+    came, the model not asked (`CHECKED_SHAPES`)."""
+    from agent.vision.learned.ends import CropGeometry, EndsCheck
+
+    class Unasked:
+        classes = ["marker", "bar"]
+        geometry = {"marker": CropGeometry.of(cfg.object("marker")), "bar": CropGeometry.of(cfg.object("bar"))}
+
+        def predict(self, crops, class_index):
+            raise AssertionError("the model was asked")
+
+    check = EndsCheck(Unasked())  # type: ignore[arg-type]
+    bar = Refined(0.2, 0.1, 0.01, 0.3, 0.060, 0.020, 0.0, True)
+    puck = Refined(0.1, 0.1, 0.015, 0.0, 0.040, 0.040, 0.0, True)
+    rod_unrefined = Refined(0.2, 0.2, 0.017, 0.1, 0.125, 0.017, float("nan"), False)
+    assert check.check(None, bar, cfg.object("bar")) is bar
+    assert check.check(None, puck, cfg.object("puck")) is puck
+    assert check.check(None, rod_unrefined, cfg.object("marker")) is rod_unrefined
+    assert check.checked == 0
+
+
 # ----------------------------------------------------------------------------- the shipped model
 
 

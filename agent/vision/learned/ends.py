@@ -12,11 +12,15 @@ frame of the measurement (along the axis, outwards; across it), through the lens
 how far the true axis lies across it. Trained on rendered scenes around perturbed true poses
 (`ends_train`), it is within 0.3 mm along and 0.2 mm across on average (models/bin-ends.md).
 
-`EndsCheck.check` keeps the edge measurement where the model agrees with it (within
+`EndsCheck.check` keeps the edge measurement of a rod where the model agrees with it (within
 `ALONG_TOL_M` at each end, `ACROSS_TOL_M` across); where not, it moves the pose by the model's
-prediction twice, and measures the edges again there with narrow windows. That measurement is
-taken when the model agrees with it; the model's own pose when the model agrees with that but
-not with any edge measurement; else the first measurement stands.
+prediction, once and twice, and measures the edges again from each with narrow windows. Of those
+the model agrees with (and within the family's size tolerance), the one it agrees with best is
+taken. Where it agrees with none, the model's own pose is taken only where the first measurement
+was grossly off (`MODEL_POSE_ALONG_M`, `MODEL_POSE_ACROSS_M`: the model's own worst predictions
+are 2-4 mm off), else the first measurement stands. Bars are not checked (`CHECKED_SHAPES`): on
+the development scenes the model disagreed with a bar's right edges too often (its end face), and
+measuring again from its pose made two bars worse by more than 1 mm.
 
 `EndsModel.load(path, cfg)` checks the file at start like the detector's model (`runner`): one
 `ConfigError` line for a missing or unreadable file, another format, classes or crops that do
@@ -35,7 +39,14 @@ from pathlib import Path
 import numpy as np
 
 from agent.vision.learned.decode import wrap_half
-from agent.vision.learned.refine import EdgeSampler, Refined, remeasure_long, seen_height_m
+from agent.vision.learned.refine import (
+    LENGTH_MARGIN_M,
+    SIZE_TOL,
+    EdgeSampler,
+    Refined,
+    remeasure_long,
+    seen_height_m,
+)
 from schemas.config import CellConfig, ObjectSpec
 from schemas.errors import ConfigError
 
@@ -49,6 +60,9 @@ ACROSS_MARGIN_M = 0.010  # a crop spans the part's half width (5 % and a bit mor
 ALONG_TOL_M = 0.0025  # the model and the edges agree at an end within this along the axis ...
 ACROSS_TOL_M = 0.002  # ... and within this across it
 TARGET_SCALE_M = 0.01  # the network's outputs are in these units
+MODEL_POSE_ALONG_M = 0.004  # where no edge measurement agrees with the model, its own pose is taken when the first
+MODEL_POSE_ACROSS_M = 0.003  # measurement is this far off at an end, along or across (the model's worst are 2-4 mm off)
+CHECKED_SHAPES = ("rod",)  # a bar's ends: the model disagreed with right edges too often (its end face), not checked
 
 
 def is_long(spec: ObjectSpec) -> bool:
@@ -127,6 +141,18 @@ def moved_by(r: Refined, pred_m: np.ndarray) -> Refined:
     mid, d = (plus + minus) / 2, plus - minus
     return Refined(float(mid[0]), float(mid[1]), r.z_m, wrap_half(math.atan2(d[1], d[0])), float(np.hypot(d[0], d[1])), r.width_m,
                    r.edge_rms_m, r.refined)
+
+
+def within_size(r: Refined, spec: ObjectSpec) -> bool:
+    """Is a measurement's length within the family's tolerance of the class's (and the margin the
+    refinement searches beyond it)?"""
+    nominal = spec.width_m if spec.resolved_shape == "rod" else max(spec.width_m, spec.height_m)
+    return abs(r.length_m - nominal) <= SIZE_TOL * nominal + LENGTH_MARGIN_M
+
+
+def residual(pred_m: np.ndarray) -> float:
+    """How far a prediction is from agreement, in tolerances (1: at the edge of agreeing)."""
+    return float(max(np.abs(pred_m[:, 0]).max() / ALONG_TOL_M, np.abs(pred_m[:, 1]).max() / ACROSS_TOL_M))
 
 
 def agrees(pred_m: np.ndarray) -> bool:
@@ -212,7 +238,7 @@ class EndsCheck:
         return self.model.predict(crops, self.model.classes.index(spec.name))
 
     def check(self, sp: EdgeSampler, r: Refined, spec: ObjectSpec, others: tuple = ()) -> Refined:
-        if spec.name not in self.model.geometry or not r.refined:
+        if spec.name not in self.model.geometry or spec.resolved_shape not in CHECKED_SHAPES or not r.refined:
             return r
         t0 = time.perf_counter()
         try:
@@ -226,13 +252,26 @@ class EndsCheck:
         if agrees(pred):
             return r
         self.doubted += 1
-        moved = moved_by(r, pred)
-        moved = moved_by(moved, self._predict(sp, spec, moved))
-        if not agrees(self._predict(sp, spec, moved)):
-            return r  # the model does not settle either: the edges' measurement stands
-        again = remeasure_long(sp, spec, moved.x_m, moved.y_m, moved.yaw_rad, moved.length_m, r.width_m, others)
-        if again is not None and agrees(self._predict(sp, spec, again)):
+        poses = []  # the model's pose, moved by its prediction once and twice
+        moved, p = r, pred
+        for _ in range(2):
+            moved = moved_by(moved, p)
+            p = self._predict(sp, spec, moved)
+            poses.append((moved, p))
+        best = None  # the edges measured again from each: the one the model agrees with best
+        for m, _ in poses:
+            again = remeasure_long(sp, spec, m.x_m, m.y_m, m.yaw_rad, m.length_m, r.width_m, others)
+            if again is None or not within_size(again, spec):
+                continue
+            q = self._predict(sp, spec, again)
+            if agrees(q) and (best is None or residual(q) < best[0]):
+                best = (residual(q), again)
+        if best is not None:
             self.remeasured += 1
-            return again
-        self.model_pose += 1
-        return moved
+            return best[1]
+        last, p_last = poses[-1]
+        gross = np.abs(pred[:, 0]).max() > MODEL_POSE_ALONG_M or np.abs(pred[:, 1]).max() > MODEL_POSE_ACROSS_M
+        if gross and agrees(p_last):
+            self.model_pose += 1
+            return last
+        return r
