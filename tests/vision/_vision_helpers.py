@@ -40,3 +40,16 @@ def detect_camera(image_bgr, cfg, detector=None):
     detector = detector or ColourDetector(cfg)
     found = [m for m in (detector.measure_camera(c) for c in detector.find(image_bgr)) if m is not None]
     return sorted(found, key=lambda m: -m.confidence)
+
+
+def pipeline_error(path: Path) -> str:
+    """The one-line `ConfigError` that building the vision pipeline from the config file gives."""
+    import pytest
+
+    from agent.vision.pipeline import Pipeline
+    from schemas.config import load_config
+    from schemas.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        Pipeline(load_config(path))
+    return str(e.value)

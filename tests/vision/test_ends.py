@@ -14,8 +14,8 @@ import pytest
 from agent.vision.learned.ends import ALONG_TOL_M, EndsModel, agrees, moved_by
 from agent.vision.learned.refine import Refined
 from schemas.config import load_config
-from schemas.errors import ConfigError
 from tests.conftest import REPO, pickcell_cmd
+from tests.vision._vision_helpers import pipeline_error
 
 BIN_CONFIG = REPO / "config" / "bin.example.toml"
 ENDS = REPO / "models" / "bin-ends.onnx"
@@ -151,21 +151,13 @@ def _with_ends(tmp_path: Path, ends: Path, objects: str | None = None) -> Path:
     return p
 
 
-def _pipeline_error(path: Path) -> str:
-    from agent.vision.pipeline import Pipeline
-
-    with pytest.raises(ConfigError) as e:
-        Pipeline(load_config(path))
-    return str(e.value)
-
-
 @pytest.mark.skipif(not DETECTOR.is_file(), reason="no shipped detector model")
 def test_a_missing_corrupt_or_foreign_ends_model_is_an_error_at_start(tmp_path):
-    assert "ends_model: file not found" in _pipeline_error(_with_ends(tmp_path, tmp_path / "nope.onnx"))
+    assert "ends_model: file not found" in pipeline_error(_with_ends(tmp_path, tmp_path / "nope.onnx"))
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"\x08\x07this is not a protobuf" * 50)
-    assert "not a readable ONNX model" in _pipeline_error(_with_ends(tmp_path, bad))
-    msg = _pipeline_error(_with_ends(tmp_path, DETECTOR))  # the detector's model is not an end check
+    assert "not a readable ONNX model" in pipeline_error(_with_ends(tmp_path, bad))
+    msg = pipeline_error(_with_ends(tmp_path, DETECTOR))  # the detector's model is not an end check
     assert "not a pickcell end-check model" in msg and "pickcell train ends" in msg
 
 
@@ -176,7 +168,7 @@ def test_an_ends_model_for_other_classes_or_sizes_is_an_error_at_start(tmp_path)
                                                           "height_m = 0.019       # rod: its diameter")
     p = tmp_path / "fat.toml"
     p.write_text(text)
-    msg = _pipeline_error(p)
+    msg = pipeline_error(p)
     assert "other sizes of 'marker'" in msg and "retrain" in msg
 
 

@@ -16,8 +16,8 @@ from agent.vision.learned.data import PixelBox, targets
 from agent.vision.learned.decode import HEAD_CHANNELS, Box, decode, nms, rotated_iou
 from agent.vision.learned.rectify import RectifiedGrid
 from schemas.config import load_config
-from schemas.errors import ConfigError
 from tests.conftest import REPO, pickcell_cmd
+from tests.vision._vision_helpers import pipeline_error
 
 BIN_CONFIG = REPO / "config" / "bin.example.toml"
 MODEL = REPO / "models" / "bin-detector.onnx"
@@ -350,19 +350,11 @@ def _with_model(tmp_path: Path, model: Path, objects: str | None = None) -> Path
     return p
 
 
-def _pipeline_error(path: Path) -> str:
-    from agent.vision.pipeline import Pipeline
-
-    with pytest.raises(ConfigError) as e:
-        Pipeline(load_config(path))
-    return str(e.value)
-
-
 def test_missing_or_corrupt_model_is_an_error_at_start(tmp_path):
-    assert "file not found" in _pipeline_error(_with_model(tmp_path, tmp_path / "nope.onnx"))
+    assert "file not found" in pipeline_error(_with_model(tmp_path, tmp_path / "nope.onnx"))
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"\x08\x07this is not a protobuf" * 50)
-    assert "not a readable ONNX model" in _pipeline_error(_with_model(tmp_path, bad))
+    assert "not a readable ONNX model" in pipeline_error(_with_model(tmp_path, bad))
 
 
 def test_relative_model_path_is_relative_to_the_config(tmp_path):
@@ -370,17 +362,17 @@ def test_relative_model_path_is_relative_to_the_config(tmp_path):
     text = BIN_CONFIG.read_text().replace('model = "../models/bin-detector.onnx"', 'model = "sub/m.onnx"')
     p = tmp_path / "cell.toml"
     p.write_text(text)
-    assert str(tmp_path / "sub" / "m.onnx") in _pipeline_error(p)
+    assert str(tmp_path / "sub" / "m.onnx") in pipeline_error(p)
 
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model (pickcell train detector makes it)")
 def test_class_mismatch_and_wrong_input_size_are_errors_at_start(tmp_path):
-    msg = _pipeline_error(_with_model(tmp_path, MODEL, objects="washer"))
+    msg = pipeline_error(_with_model(tmp_path, MODEL, objects="washer"))
     assert "classes" in msg and "washer" in msg
     text = _with_model(tmp_path, MODEL).read_text().replace("x_m = 0.4", "x_m = 0.5")  # a wider workspace
     p = tmp_path / "wide.toml"
     p.write_text(text)
-    msg = _pipeline_error(p)
+    msg = pipeline_error(p)
     assert "takes input" in msg and "retrain" in msg
 
 

@@ -47,6 +47,7 @@ from agent.vision.learned.refine import (
     remeasure_long,
     seen_height_m,
 )
+from agent.vision.learned.runner import open_session
 from schemas.config import CellConfig, ObjectSpec
 from schemas.errors import ConfigError
 
@@ -168,21 +169,7 @@ class EndsModel:
 
     @classmethod
     def load(cls, path: Path, cfg: CellConfig) -> EndsModel:
-        import onnxruntime as ort
-
-        if not path.is_file():
-            raise ConfigError(f"[detector] ends_model: file not found: {path}")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.log_severity_level = 3
-        try:
-            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own untyped errors for any bad file
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ConfigError(f"[detector] ends_model {path} is not a readable ONNX model: {first[:200]}") from None
-        meta = dict(sess.get_modelmeta().custom_metadata_map)
+        sess, meta = open_session(path, "ends_model")
         if meta.get("format") != ENDS_FORMAT:
             raise ConfigError(f"[detector] ends_model {path} is not a pickcell end-check model "
                               f"(metadata format {meta.get('format')!r}, expected {ENDS_FORMAT!r}); "

@@ -25,6 +25,26 @@ log = logging.getLogger(__name__)
 MODEL_FORMAT = "pickcell-rotated-box-1"
 
 
+def open_session(path: Path, key: str) -> tuple[object, dict[str, str]]:
+    """An onnxruntime session of the file that `[detector] <key>` names (one thread, CPU) and its
+    metadata; `ConfigError` with one line when the file is missing or not a readable ONNX model."""
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise ConfigError(f"[detector] {key}: file not found: {path}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own untyped errors for any bad file
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ConfigError(f"[detector] {key} {path} is not a readable ONNX model: {first[:200]}") from None
+    return sess, dict(sess.get_modelmeta().custom_metadata_map)
+
+
 @dataclass
 class OnnxModel:
     session: object
@@ -36,21 +56,7 @@ class OnnxModel:
 
     @classmethod
     def load(cls, path: Path, cfg: CellConfig) -> OnnxModel:
-        import onnxruntime as ort
-
-        if not path.is_file():
-            raise ConfigError(f"[detector] model: file not found: {path}")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.log_severity_level = 3
-        try:
-            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own untyped errors for any bad file
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ConfigError(f"[detector] model {path} is not a readable ONNX model: {first[:200]}") from None
-        meta = dict(sess.get_modelmeta().custom_metadata_map)
+        sess, meta = open_session(path, "model")
         if meta.get("format") != MODEL_FORMAT:
             raise ConfigError(f"[detector] model {path} is not a pickcell rotated-box model "
                               f"(metadata format {meta.get('format')!r}, expected {MODEL_FORMAT!r}); "
