@@ -79,6 +79,34 @@ def test_only_rods_are_checked_and_an_unrefined_box_is_left_alone(cfg):
     assert check.checked == 0
 
 
+def test_a_model_that_gives_non_finite_offsets_leaves_the_measurement_alone(cfg):
+    """A model giving NaN (a corrupt weight), infinity, or an end a metre away (off any crop): the
+    rod's edge measurement goes back unchanged, never a pose with such a number in it."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned.ends import CropGeometry, EndsCheck
+    from agent.vision.learned.refine import EdgeSampler
+
+    for i in range(10):  # the first scene of seed 91 with a rod in it
+        img, truth = render_random(cfg, np.random.default_rng([91, i]))
+        rods = [o for o in truth.objects if o.label == "marker"]
+        if rods:
+            break
+    sp = EdgeSampler(img, np.linalg.inv(truth.T_table_camera), cfg.camera.camera_matrix(), cfg.camera.dist_coeffs())
+    rod = rods[0]
+    r = Refined(rod.position_table_m[0], rod.position_table_m[1], 0.017, rod.yaw_table_rad, rod.length_m, 0.017, 0.0, True)
+    for bad in (math.nan, math.inf, 1.0):
+        class Broken:
+            classes = ["marker", "bar"]
+            geometry = {"marker": CropGeometry.of(cfg.object("marker"))}
+
+            def predict(self, crops, class_index, bad=bad):
+                return np.full((len(crops), 2), bad)
+
+        check = EndsCheck(Broken())  # type: ignore[arg-type]
+        out = check.check(sp, r, cfg.object("marker"))
+        assert out == r and check.checked == 1
+
+
 # ----------------------------------------------------------------------------- the shipped model
 
 

@@ -151,6 +151,14 @@ def within_size(r: Refined, spec: ObjectSpec) -> bool:
     return abs(r.length_m - nominal) <= SIZE_TOL * nominal + LENGTH_MARGIN_M
 
 
+def usable(pred_m: np.ndarray, geom: CropGeometry) -> bool:
+    """Is a prediction finite and inside the crop it was made on (its end within the crop's
+    along span, its axis within its across span)? Outside, the model cannot have seen it."""
+    half_along_m = (ALONG_SAMPLES - 1) / 2 * ALONG_STEP_M
+    return bool(np.all(np.isfinite(pred_m)) and np.abs(pred_m[:, 0]).max() <= half_along_m
+                and np.abs(pred_m[:, 1]).max() <= geom.across_half_m)
+
+
 def residual(pred_m: np.ndarray) -> float:
     """How far a prediction is from agreement, in tolerances (1: at the edge of agreeing)."""
     return float(max(np.abs(pred_m[:, 0]).max() / ALONG_TOL_M, np.abs(pred_m[:, 1]).max() / ACROSS_TOL_M))
@@ -229,21 +237,25 @@ class EndsCheck:
             return r
         t0 = time.perf_counter()
         try:
-            return self._check(sp, r, spec, others)
+            out = self._check(sp, r, spec, others)
         finally:
             self.seconds += time.perf_counter() - t0
+        return out if all(math.isfinite(v) for v in (out.x_m, out.y_m, out.yaw_rad, out.length_m, out.width_m)) else r
 
     def _check(self, sp: EdgeSampler, r: Refined, spec: ObjectSpec, others: tuple) -> Refined:
         self.checked += 1
         pred = self._predict(sp, spec, r)
-        if agrees(pred):
-            return r
+        geom = self.model.geometry[spec.name]
+        if not usable(pred, geom) or agrees(pred):
+            return r  # (a prediction off its crop, or not finite, says nothing: the edges' measurement stands)
         self.doubted += 1
         poses = []  # the model's pose, moved by its prediction once and twice
         moved, p = r, pred
         for _ in range(2):
             moved = moved_by(moved, p)
             p = self._predict(sp, spec, moved)
+            if not usable(p, geom):
+                return r
             poses.append((moved, p))
         best = None  # the edges measured again from each: the one the model agrees with best
         for m, _ in poses:
