@@ -181,7 +181,7 @@ class DetectorConfig(Section):
     runs the rotated-box network of `model` (an ONNX file, path relative to the config file) on the
     rectified workspace image, keeping boxes scoring at least `min_score` after rotated NMS at `nms_iou`.
     `ends_model` (optional, learned only): the end-check network (`pickcell train ends`) that checks
-    each long part's measured ends and axis, and has it measured again where they disagree.
+    each rod's measured ends and axis, and has it measured again where they disagree.
     """
 
     kind: Literal["hsv", "learned"] = "hsv"
