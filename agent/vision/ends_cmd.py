@@ -35,11 +35,11 @@ def run_train_ends(config: Path | None, out: Path, images: int = 2400, epochs: i
         raise PickcellError("training needs torch: pip install -e '.[train]' (torch==2.13.0, onnx)") from None
     from agent.vision.learned.ends import ACROSS_SAMPLES, ALONG_SAMPLES, EndsModel, long_classes
     from agent.vision.learned.ends_train import (
-        count_macs,
         end_samples,
         export_ends_onnx,
         train_ends,
     )
+    from agent.vision.learned.net import count_macs
     from agent.vision.learned.train import ProgressBar
     from agent.vision.train_cmd import _cpu_name
     from schemas.config import load_config
@@ -101,7 +101,7 @@ def run_train_ends(config: Path | None, out: Path, images: int = 2400, epochs: i
                    f"--seed {seed} --eval-images {eval_images}",
         "classes": classes, "images": images, "crops": n_train, "epochs": epochs, "seed": seed,
         "eval_images": eval_images, "eval_crops": int(len(hc)),
-        "parameters": int(sum(p.numel() for p in res.model.parameters())), "macs_per_crop": count_macs(res.model),
+        "parameters": int(sum(p.numel() for p in res.model.parameters())), "macs_per_crop": count_macs(res.model, ACROSS_SAMPLES, ALONG_SAMPLES, channels=4),
         "file_bytes": out.stat().st_size, "two_crops_ms": call_ms,
         "seconds": {"render": t_render, "train": res.seconds, "eval": t_eval, "total": time.monotonic() - t_all},
         "losses": res.losses, "held_out": {"along_mm": stats(err_mm[:, 0]), "across_mm": stats(err_mm[:, 1]),

@@ -113,6 +113,8 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
         st: dict[str, list[float]] = {k: [] for k in ("markers", "rectification", "inference", "decoding + NMS",
                                                        "refinement + pose", "of which the end check")}
         pipe.reset()
+        if det.ends is not None:
+            det.ends.checked = det.ends.doubted = det.ends.remeasured = det.ends.model_pose = 0
         for img in stream:
             t0 = time.perf_counter()
             pose = det.locator.locate(img)
@@ -128,7 +130,8 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
             ends_s = det.ends.seconds if det.ends is not None else 0.0
             det.refine_boxes(img, pose.T_camera_workspace, boxes)
             t5 = time.perf_counter()
-            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=False):
+            for k, dt in zip(("markers", "rectification", "inference", "decoding + NMS", "refinement + pose"),
+                             (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
                 st[k].append(dt)
             if det.ends is not None:
                 st["of which the end check"].append(det.ends.seconds - ends_s)
@@ -143,6 +146,10 @@ def bench_learned(cfg, frames: int = 300, scenes: int = 5, seed: int = 31) -> di
         for k, v in st.items():
             if v:
                 _row(f"  stage: {k}", v)
+        if det.ends is not None:
+            e = det.ends
+            print(f"{'':4s}(end check, over the stage runs: {e.checked} rods checked, {e.doubted} doubted, "
+                  f"{e.remeasured} measured again, {e.model_pose} at the model's own pose)")
         a, f, m = np.array(ours_t) * 1e3, np.array(fresh_t) * 1e3, np.array(measuring_t) * 1e3
         return {"p50_ms": percentile(m, 50), "p99_ms": percentile(m, 99),
                 "full_search_p50_ms": percentile(f, 50), "full_search_p99_ms": percentile(f, 99),

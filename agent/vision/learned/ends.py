@@ -165,7 +165,8 @@ def residual(pred_m: np.ndarray) -> float:
 
 
 def agrees(pred_m: np.ndarray) -> bool:
-    return bool(np.abs(pred_m[:, 0]).max() <= ALONG_TOL_M and np.abs(pred_m[:, 1]).max() <= ACROSS_TOL_M)
+    """Does the model agree with the measurement it was shown (within the tolerances at both ends)?"""
+    return residual(pred_m) <= 1.0
 
 
 @dataclass
@@ -218,7 +219,7 @@ class EndsModel:
 
 @dataclass
 class EndsCheck:
-    """The check of `EndsModel` on a frame's long parts; counts what it did (for the bench and logs)."""
+    """The check of `EndsModel` on a frame's rods; counts what it did (`pickcell bench vision` prints it)."""
 
     model: EndsModel
     checked: int = 0
@@ -226,7 +227,6 @@ class EndsCheck:
     remeasured: int = 0
     model_pose: int = 0
     seconds: float = 0.0  # spent in `check`
-
 
     def _predict(self, sp: EdgeSampler, spec: ObjectSpec, r: Refined) -> np.ndarray:
         crops = end_crops(sp, self.model.geometry[spec.name], r.x_m, r.y_m, r.yaw_rad, r.length_m)

@@ -197,21 +197,3 @@ def export_ends_onnx(model: EndNet, path, cfg: CellConfig, extra: dict | None = 
         p.key, p.value = k, v
     m.producer_name = "pickcell train ends"
     onnx.save(m, str(path))
-
-
-def count_macs(model: EndNet) -> int:
-    macs = 0
-
-    def hook(mod, _inp, out):  # noqa: ANN001
-        nonlocal macs
-        if isinstance(mod, nn.Conv2d):
-            macs += int(out.numel() // out.shape[0]) * mod.in_channels * mod.kernel_size[0] * mod.kernel_size[1] // mod.groups
-        elif isinstance(mod, nn.Linear):
-            macs += mod.in_features * mod.out_features
-
-    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d | nn.Linear)]
-    with torch.no_grad():
-        model(torch.zeros(1, 4, ACROSS_SAMPLES, ALONG_SAMPLES))
-    for h in hs:
-        h.remove()
-    return macs

@@ -60,20 +60,24 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(model: RotatedBoxNet, height: int, width: int) -> int:
-    """Multiply-accumulates of one forward pass (convolutions; the rest is negligible)."""
+def count_macs(model: nn.Module, height: int, width: int, channels: int = 3) -> int:
+    """Multiply-accumulates of one forward pass of one input (convolutions and linear layers; the
+    rest is negligible)."""
     macs = 0
 
-    def hook(mod: nn.Conv2d, _inp, out):  # noqa: ANN001
+    def hook(mod: nn.Module, _inp, out):  # noqa: ANN001
         nonlocal macs
+        if isinstance(mod, nn.Linear):
+            macs += mod.in_features * mod.out_features
+            return
         k = mod.kernel_size[0] * mod.kernel_size[1] * (mod.in_channels // mod.groups)
         macs += int(out.numel() // out.shape[0]) * k
 
-    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d | nn.Linear)]
     was = model.training
     model.eval()
     with torch.no_grad():
-        model(torch.zeros(1, 3, height, width))
+        model(torch.zeros(1, channels, height, width))
     model.train(was)
     for h in hs:
         h.remove()
