@@ -98,6 +98,13 @@ class WorkspaceLocator:
         # scenes lost one of the four markers, so every part in them. At 15: none, and no false id
         # (at 12: 1; 20: none). Only the candidates change: the bits and corners are read as before.
         params.adaptiveThreshConstant = 15
+        # A candidate's bits are read from it warped to this many pixels per cell (OpenCV's default 4),
+        # each cell's 13 % margin left out. At 4, an image blurred more than the family's 1 px read
+        # marker 0's bits wrong: of 2000 rendered bin scenes blurred by a further sigma of 1.5 px,
+        # 27 lost it (and so every part); at 8, none, and none of 100 at 2.0 px (31 at 4). The same
+        # 2000 unblurred scenes: no scene lost, no false id, the corners to the bit (they are found
+        # before the bits are read).
+        params.perspectiveRemovePixelPerCell = 8
         self.detector = cv2.aruco.ArucoDetector(dictionary, params)
         self.plane_xy = {m.id: (m.x_m, m.y_m) for m in self.ws.markers}
         self.K = cfg.camera.camera_matrix()

@@ -78,3 +78,37 @@ def test_a_small_skewed_marker_is_a_candidate(seed, scene, lost_id):
     assert pose is not None  # where the camera is, in the workspace (= the render's table) frame
     camera_m = np.linalg.inv(pose.T_camera_workspace)[:3, 3]
     assert np.linalg.norm(camera_m - np.asarray(truth.T_table_camera, float)[:3, 3]) < 0.002
+
+
+@pytest.mark.parametrize("seed,scene", [(7, 5), (7, 61), (14, 18)])
+def test_a_blurred_marker_has_its_bits_read(seed, scene):
+    """Rendered bin scenes blurred by a further sigma of 1.5 px (more than the family's 1 px, as a
+    camera out of focus or another renderer's blur): read at OpenCV's 4 pixels per cell, marker 0's
+    bits come out wrong and the scene is lost; at 8, all four markers are found, with the same
+    corners where both find one, at the true pose."""
+    import cv2
+
+    from agent.vision.camera.scene import render_random
+    from agent.vision.workspace import WorkspaceLocator
+    from schemas.config import load_config
+    from tests.conftest import REPO
+
+    cfg = load_config(REPO / "config" / "bin.example.toml")
+    img, truth = render_random(cfg, np.random.default_rng([seed, scene]))
+    blurred = cv2.GaussianBlur(img, (0, 0), 1.5)
+    loc = WorkspaceLocator(cfg, track=False)
+    params = loc.detector.getDetectorParameters()
+    params.perspectiveRemovePixelPerCell = 4
+    at_four = cv2.aruco.ArucoDetector(loc.detector.getDictionary(), params)
+    corners4, ids4, _ = at_four.detectMarkers(cv2.cvtColor(blurred, cv2.COLOR_BGR2GRAY))
+    ids4 = [] if ids4 is None else ids4.ravel().tolist()
+    assert 0 not in ids4  # the case: read at 4 pixels per cell, marker 0 is lost
+    found = loc._detect(blurred)
+    assert sorted(found) == [0, 1, 2, 3]
+    for c4, i in zip(corners4, ids4, strict=True):
+        if i in found:
+            np.testing.assert_array_equal(found[i], c4.reshape(4, 2).astype(np.float64))
+    pose = loc.locate(blurred)
+    assert pose is not None
+    camera_m = np.linalg.inv(pose.T_camera_workspace)[:3, 3]
+    assert np.linalg.norm(camera_m - np.asarray(truth.T_table_camera, float)[:3, 3]) < 0.002
