@@ -784,3 +784,35 @@ def test_unchanged_sees_through_noise_but_not_a_moved_part():
     moved[80:90, 100:130] = base[80:90, 100:130] * 0 + cv2.GaussianBlur(base, (0, 0), 3)[80:90, 100:130]
     moved[81:91, 101:131] = 40  # the bar moved by one pixel (2 mm) down and right
     assert not unchanged(noisy(base), noisy(moved))
+
+
+def test_a_bar_turned_onto_its_own_shadow_is_fitted_again_near_its_box(cfg, shipped, monkeypatch):
+    """A black bar on a grey table whose cast shadow, all the direct light blocked (the family's
+    darkest), is nearly as dark as the bar: the first fit turned 8° from the network's box onto
+    the shadow (3.9 mm and 12° off). A first fit turned further than the network's error is fitted
+    again near its box, and the refit, whose top is one colour, is kept: within 1 mm and 1.5°."""
+    import dataclasses
+
+    from agent.vision.camera.render import render
+    from agent.vision.camera.scene import sample_scene
+    from agent.vision.learned import refine as R
+
+    rng = np.random.default_rng([48, 96])
+    scene = sample_scene(cfg, rng)
+    scene = dataclasses.replace(scene, light=dataclasses.replace(scene.light, shadow=1.0))
+    img, truth = render(cfg, scene, rng)
+    o = min((o for o in truth.objects if o.label == "bar"), key=lambda o: math.dist(o.position_table_m[:2], (0.0443, 0.1842)))
+    assert math.dist(o.position_table_m[:2], (0.0443, 0.1842)) < 0.001
+
+    def measured():
+        shipped.reset()
+        d = min((d for d in shipped.measure(img) if d.label == "bar"),
+                key=lambda d: math.dist(d.position_m[:2], o.position_table_m[:2]))
+        turned = math.degrees(abs(math.asin(math.sin(d.yaw_rad - o.yaw_table_rad))))
+        return math.dist(d.position_m[:2], o.position_table_m[:2]), turned
+
+    err_m, turned_deg = measured()
+    assert err_m < 0.001 and turned_deg < 1.5
+    monkeypatch.setattr(R, "BAR_TURN_MAX_RAD", math.inf)
+    err_m, turned_deg = measured()
+    assert err_m > 0.003 and turned_deg > 8.0

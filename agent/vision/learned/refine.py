@@ -10,7 +10,10 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
 - bar (a box of height t): the top face's edges lie on z = t. On a side facing the camera's foot
   the bottom edge shows too, displaced by δ = (C − X)·n · t / Hc outside the top edge (the wall
   between them); the side's top edge is where the evidence G(e) + G(e + δ) is best. A rectangle
-  (centre, yaw, length, width) is fitted to the top edge points.
+  (centre, yaw, length, width) is fitted to the top edge points. A first fit turned further from
+  the network's box than the network's error (a dark bar's own shadow, nearly as dark, can hold a
+  side) is fitted again near the box, and the refit kept where more of its top is one colour
+  (`off_top_share`).
 - puck (a standing cylinder of height t): the same on radial lines; the bottom rim appears as a
   circle shifted towards the foot; a circle is fitted to the top rim points.
 - rod (a cylinder of diameter d lying on its side): its two long silhouette lines are tangent to
@@ -107,6 +110,10 @@ LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are 
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
 BAR_LONGER_M = 0.002  # ... where it is longer by more than this ...
 BAR_TOP_TOL = (4.0, 0.02)  # ... and the stretch past an end differs from the top's colour by more than this
+BAR_TURN_MAX_RAD = math.radians(3.0)  # a box's first fit turned further than this from the network's (within ~3 deg at p99) ...
+BAR_TOP_GRID = (11, 5)  # ... has its top sampled on this grid (along, across; 84 % and 76 % of its size) ...
+BAR_OFF_TOL = (12.0, 0.06)  # ... a sample off the top's median colour by more than this (grey levels + share of its brightest channel) ...
+BAR_OFF_GAIN = 0.03  # ... and is fitted again near the network's box, the refit kept where this share less of its top is off
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
@@ -431,6 +438,21 @@ def _ends_held_by_extent(sp: EdgeSampler, fit: tuple[float, float, float, float,
     return float(c[0]), float(c[1]), yaw, ends[0] - ends[1], width, rms
 
 
+def off_top_share(sp: EdgeSampler, x_m: float, y_m: float, yaw_rad: float, length_m: float, width_m: float,
+                  t_m: float) -> float:
+    """The share of a box's top (BAR_TOP_GRID over its middle) whose colour is off the top's median
+    by more than BAR_OFF_TOL: a box's top is one colour, face up; a rectangle fitted partly onto its
+    own shadow or a neighbour is not."""
+    u = np.array([math.cos(yaw_rad), math.sin(yaw_rad)])
+    v = np.array([-u[1], u[0]])
+    a = np.linspace(-0.42, 0.42, BAR_TOP_GRID[0]) * length_m
+    b = np.linspace(-0.38, 0.38, BAR_TOP_GRID[1]) * width_m
+    pts = np.array([x_m, y_m]) + a[:, None, None] * u + b[None, :, None] * v
+    col = sp.colours(pts.reshape(-1, 2), t_m)
+    med = _med0(col)
+    return float((np.abs(col - med).max(axis=1) > BAR_OFF_TOL[0] + BAR_OFF_TOL[1] * float(med.max())).mean())
+
+
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
                nominal: tuple[float, float], others: tuple[Box, ...] = (), use_extent: bool = True) -> Refined | None:
     """The rectangle fitted around the network's box — with the top's colour checked inside each
@@ -441,6 +463,13 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     (`use_extent=False`: the rectangle fitted around the network's box only)."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
+    if fit is not None and abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD:
+        # turned further than the network's error: a dark part's own shadow, or a neighbour, may
+        # hold a side. Fitted again near the network's box; the refit kept where its top is more one colour
+        again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[1], WIN_M[1], by_colour=True)
+        if again is not None and (off_top_share(sp, *again[:5], t_m) + BAR_OFF_GAIN
+                                  <= off_top_share(sp, *fit[:5], t_m)):
+            fit = again
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
