@@ -816,3 +816,27 @@ def test_a_bar_turned_onto_its_own_shadow_is_fitted_again_near_its_box(cfg, ship
     monkeypatch.setattr(R, "BAR_TURN_MAX_RAD", math.inf)
     err_m, turned_deg = measured()
     assert err_m > 0.003 and turned_deg > 8.0
+
+
+def test_a_bars_extent_longer_than_any_part_is_not_used(cfg, shipped, monkeypatch):
+    """A black bar on a dark table, the image darkened (255·(x/255)^1.8, as another camera's tone
+    curve): its cast shadow past an end is as dark as the bar, so where both long sides run goes on
+    into the shadow, 66 mm for a 62.6 mm bar, longer than any bar of the family. Such an extent is
+    not used and the first fit stands: within 1 mm; used, the bar is refitted along it, more than
+    3 mm off (measured: 7.4 mm)."""
+    from agent.vision.camera.scene import render_random
+    from agent.vision.learned import refine as R
+
+    img, truth = render_random(cfg, np.random.default_rng([48, 79]))
+    img = np.clip(255.0 * (img / 255.0) ** 1.8 + 0.5, 0, 255).astype(np.uint8)
+    at = (0.2538, 0.2578)
+    o = min((o for o in truth.objects if o.label == "bar"), key=lambda o: math.dist(o.position_table_m[:2], at))
+    assert math.dist(o.position_table_m[:2], at) < 0.001
+
+    def error_m():
+        shipped.reset()
+        return min(math.dist(d.position_m[:2], o.position_table_m[:2]) for d in shipped.measure(img) if d.label == "bar")
+
+    assert error_m() < 0.001
+    monkeypatch.setattr(R, "BAR_EXTENT_IN_TOL", False)
+    assert error_m() > 0.003

@@ -13,7 +13,8 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   (centre, yaw, length, width) is fitted to the top edge points. A first fit turned further from
   the network's box than the network's error (a dark bar's own shadow, nearly as dark, can hold a
   side) is fitted again near the box, and the refit kept where more of its top is one colour
-  (`off_top_share`).
+  (`off_top_share`). A bar's extent longer than any bar of the family is not used unless its fit
+  is short (a shadow as dark as the bar lets the long sides run on past an end).
 - puck (a standing cylinder of height t): the same on radial lines; the bottom rim appears as a
   circle shifted towards the foot; a circle is fitted to the top rim points.
 - rod (a cylinder of diameter d lying on its side): its two long silhouette lines are tangent to
@@ -110,6 +111,8 @@ LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are 
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
 BAR_LONGER_M = 0.002  # ... where it is longer by more than this ...
 BAR_TOP_TOL = (4.0, 0.02)  # ... and the stretch past an end differs from the top's colour by more than this
+BAR_EXTENT_IN_TOL = True  # a long box's extent longer than the family's tolerance is not used ...
+BAR_FIT_SHORT_M = 0.001  # ... unless the first fit is within this of the shortest part (an end missed)
 BAR_TURN_MAX_RAD = math.radians(3.0)  # a box's first fit turned further than this from the network's (within ~3 deg at p99) ...
 BAR_TOP_GRID = (11, 5)  # ... has its top sampled on this grid (along, across; 84 % and 76 % of its size) ...
 BAR_OFF_TOL = (12.0, 0.06)  # ... a sample off the top's median colour by more than this (grey levels + share of its brightest channel) ...
@@ -482,7 +485,10 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         moved = False
         if ext is not None:
             shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
-            if abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
+            if (BAR_EXTENT_IN_TOL and ext_len > (1 + SIZE_TOL) * nominal[0] + LENGTH_MARGIN_M + EXTENT_STEP_M
+                    and length >= (1 - SIZE_TOL) * nominal[0] + BAR_FIT_SHORT_M):
+                pass  # longer than any part of the family (run on into a shadow as dark as the bar), and the fit is not short
+            elif abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
         if moved:
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
