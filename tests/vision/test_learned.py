@@ -604,13 +604,16 @@ def test_a_long_part_moved_far_from_a_confident_box_is_measured_again_near_it(cf
     more than a tenth of the length from a confident network box: measured again near the box,
     within 1 mm; without that, the second rod and the bar more than 10 mm off (measured: 16.5 and
     11.2 mm). The first rod (33.6 mm off without it when the rule came) is now measured right on
-    its own."""
+    its own, and the bar is now held by its over-long extent being set aside too
+    (`BAR_EXTENT_IN_TOL`): without both, 17.7 mm off."""
     from agent.vision.learned import refine as R
 
     cases = [(22, 80, "marker", (0.1408, 0.0734)), (22, 92, "marker", (0.0638, 0.1324)),
              (21, 60, "bar", (0.0799, 0.1646))]
     assert all(_error_at(cfg, shipped, *c) < 0.001 for c in cases)
     monkeypatch.setattr(R, "MOVE_MAX", 10.0)
+    assert _error_at(cfg, shipped, *cases[2]) < 0.001
+    monkeypatch.setattr(R, "BAR_EXTENT_IN_TOL", False)
     assert all(_error_at(cfg, shipped, *c) > 0.010 for c in cases[1:])
 
 
