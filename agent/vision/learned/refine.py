@@ -466,7 +466,8 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     (`use_extent=False`: the rectangle fitted around the network's box only)."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
-    if fit is not None and abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD:
+    long_box = nominal[0] > 1.5 * nominal[1]  # a squarish box's yaw is its network's only to a quarter turn
+    if fit is not None and long_box and abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD:
         # turned further than the network's error: a dark part's own shadow, or a neighbour, may
         # hold a side. Fitted again near the network's box; the refit kept where its top is more one colour
         again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[1], WIN_M[1], by_colour=True)
@@ -476,7 +477,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
-    if use_extent and nominal[0] > 1.5 * nominal[1]:
+    if use_extent and long_box:
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-u[1], u[0]])
         ext = _extent(sp, np.array([cx, cy]), u, v, width / 2, -width / 2, t_m, nominal[0], EXTENT_SIDE_M["box"],
