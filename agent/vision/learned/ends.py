@@ -44,6 +44,7 @@ from agent.vision.learned.refine import (
     SIZE_TOL,
     EdgeSampler,
     Refined,
+    long_footprint,
     remeasure_long,
     seen_height_m,
 )
@@ -72,7 +73,7 @@ def is_long(spec: ObjectSpec) -> bool:
         return True
     if spec.resolved_shape == "cylinder":
         return False
-    return max(spec.width_m, spec.height_m) > 1.5 * min(spec.width_m, spec.height_m)
+    return long_footprint((max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m)))
 
 
 def long_classes(cfg: CellConfig) -> list[str]:

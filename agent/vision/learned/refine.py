@@ -111,6 +111,7 @@ LENGTH_MARGIN_M = 0.0005  # ... and a long part's extent and a rod's length are 
 BAR_KEEP_EXTENT = True  # a long box's refit come out longer than its extent has its free ends put back at the extent's ...
 BAR_LONGER_M = 0.002  # ... where it is longer by more than this ...
 BAR_TOP_TOL = (4.0, 0.02)  # ... and the stretch past an end differs from the top's colour by more than this
+LONG_RATIO = 1.5  # a box this many times as long as wide is a long part (`long_footprint`)
 BAR_EXTENT_IN_TOL = True  # a long box's extent longer than the family's tolerance is not used ...
 BAR_FIT_SHORT_M = 0.001  # ... unless the first fit is within this of the shortest part (an end missed)
 BAR_TURN_MAX_RAD = math.radians(3.0)  # a box's first fit turned further than this from the network's (within ~3 deg at p99) ...
@@ -441,6 +442,12 @@ def _ends_held_by_extent(sp: EdgeSampler, fit: tuple[float, float, float, float,
     return float(c[0]), float(c[1]), yaw, ends[0] - ends[1], width, rms
 
 
+def long_footprint(nominal: tuple[float, float]) -> bool:
+    """Is a footprint (length, width) more than 1.5 times as long as wide? Such a box has ends
+    (its extent is searched like a rod's) and a yaw its network knows better than a quarter turn."""
+    return nominal[0] > LONG_RATIO * nominal[1]
+
+
 def off_top_share(sp: EdgeSampler, x_m: float, y_m: float, yaw_rad: float, length_m: float, width_m: float,
                   t_m: float) -> float:
     """The share of a box's top (BAR_TOP_GRID over its middle) whose colour is off the top's median
@@ -466,7 +473,7 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     (`use_extent=False`: the rectangle fitted around the network's box only)."""
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
-    long_box = nominal[0] > 1.5 * nominal[1]  # a squarish box's yaw is its network's only to a quarter turn
+    long_box = long_footprint(nominal)
     if fit is not None and long_box and abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD:
         # turned further than the network's error: a dark part's own shadow, or a neighbour, may
         # hold a side. Fitted again near the network's box; the refit kept where its top is more one colour
@@ -486,10 +493,10 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
         moved = False
         if ext is not None:
             shift, ext_len = 0.5 * (ext.plus_m + ext.minus_m), ext.plus_m - ext.minus_m
-            if (BAR_EXTENT_IN_TOL and ext_len > (1 + SIZE_TOL) * nominal[0] + LENGTH_MARGIN_M + EXTENT_STEP_M
-                    and length >= (1 - SIZE_TOL) * nominal[0] + BAR_FIT_SHORT_M):
-                pass  # longer than any part of the family (run on into a shadow as dark as the bar), and the fit is not short
-            elif abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M:
+            # longer than any part of the family (run on into a shadow as dark as the bar), with a fit that is not short
+            ran_on = (BAR_EXTENT_IN_TOL and ext_len > (1 + SIZE_TOL) * nominal[0] + LENGTH_MARGIN_M + EXTENT_STEP_M
+                      and length >= (1 - SIZE_TOL) * nominal[0] + BAR_FIT_SHORT_M)
+            if not ran_on and (abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M):
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
         if moved:
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
@@ -1194,7 +1201,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     length, width = box.length_m * k, box.width_m * k
     shape = spec.resolved_shape
     nominal = (max(spec.width_m, spec.height_m), min(spec.width_m, spec.height_m))
-    nominal_long = nominal[0] > 1.5 * nominal[1]  # a long box: its extent is searched like a rod's
+    nominal_long = long_footprint(nominal)  # a long box: its extent is searched like a rod's
     out = None
     near_the_box: Callable[[], Refined | None] | None = None  # a long part measured again without its extent
     if shape == "rod":
