@@ -703,6 +703,7 @@ def test_a_bar_is_not_lengthened_into_its_shadow_past_its_extent(cfg, shipped, m
     monkeypatch.setattr(R, "BAR_TOP_TOL", (-1.0, 0.0))
     assert _error_at(cfg, shipped, *white) > 0.001
     monkeypatch.setattr(R, "BAR_KEEP_EXTENT", False)
+    monkeypatch.setattr(R, "BAR_OFF_CHECK", False)  # (it holds the first too: its top is off its colour)
     assert all(_error_at(cfg, shipped, *c) > 0.002 for c in cases)
 
 
@@ -817,6 +818,7 @@ def test_a_bar_turned_onto_its_own_shadow_is_fitted_again_near_its_box(cfg, ship
     err_m, turned_deg = measured()
     assert err_m < 0.001 and turned_deg < 1.5
     monkeypatch.setattr(R, "BAR_TURN_MAX_RAD", math.inf)
+    monkeypatch.setattr(R, "BAR_OFF_CHECK", False)  # (it holds it too: the turned fit's top is off its colour)
     err_m, turned_deg = measured()
     assert err_m > 0.003 and turned_deg > 8.0
 
@@ -843,3 +845,72 @@ def test_a_bars_extent_longer_than_any_part_is_not_used(cfg, shipped, monkeypatc
     assert error_m() < 0.001
     monkeypatch.setattr(R, "BAR_EXTENT_IN_TOL", False)
     assert error_m() > 0.003
+
+
+def _bar_error_m(cfg, shipped, key, at):
+    """The rendered scene `key`'s bar at `at` (workspace x, y): a function measuring it (m)."""
+    from agent.vision.camera.scene import render_random
+
+    img, truth = render_random(cfg, np.random.default_rng(key))
+    o = min((o for o in truth.objects if o.label == "bar"), key=lambda o: math.dist(o.position_table_m[:2], at))
+    assert math.dist(o.position_table_m[:2], at) < 0.001
+
+    def error_m():
+        shipped.reset()
+        return min(math.dist(d.position_m[:2], o.position_table_m[:2]) for d in shipped.measure(img) if d.label == "bar")
+
+    return error_m
+
+
+def test_a_bars_end_taken_at_its_end_faces_foot_is_moved_in(cfg, shipped, monkeypatch):
+    """A bar's end facing the camera, its end face (3.7 mm wide in the top's plane) lit like its
+    top: the top's end edge does not show and the face's foot was taken for the end, the bar 3.6 mm
+    long and 2 mm off. Past the end is the table, not the top's colour shaded: the end is moved in
+    by the face's width, within 0.5 mm; without the check, more than 1.5 mm off (measured: 1.99)."""
+    from agent.vision.learned import refine as R
+
+    error_m = _bar_error_m(cfg, shipped, [23, 56], (0.3044, 0.2450))
+    assert error_m() < 0.0005
+    monkeypatch.setattr(R, "BAR_FOOT_CHECK", False)
+    assert error_m() > 0.0015
+
+
+def test_a_bars_end_face_of_its_own_colour_shaded_is_not_taken_for_the_table(cfg, shipped, monkeypatch):
+    """A grey bar on a darker grey table, its end face facing the camera in shade: the face's foot
+    does not show against the table's shadow, so the image there has one edge, as a foot taken for
+    the end has. The colour just past the end is the top's scaled (an end face of its colour), so
+    the end is left, within 0.5 mm; taken for the table, the end is moved in by 3.2 mm, more than
+    1.2 mm off (measured: 1.45)."""
+    from agent.vision.learned import refine as R
+
+    error_m = _bar_error_m(cfg, shipped, [36, 95], (0.3110, 0.1986))
+    assert error_m() < 0.0005
+    monkeypatch.setattr(R, "FOOT_SHADE_TOL", (-1.0, 0.0))
+    assert error_m() > 0.0012
+
+
+def test_a_bars_first_fit_with_its_top_off_its_colour_is_fitted_again_near_its_box(cfg, shipped, monkeypatch):
+    """A light grey bar on a white table, its shadow along one side: the first fit's pair of long
+    sides moved 3.8 mm across, one onto the edge of the shadow, its turn within the network's
+    error. A share of its top off the top's colour has it fitted again near the
+    network's box, where its top is one colour: within 1 mm; without the check, more than 3 mm off
+    (measured: 3.91)."""
+    from agent.vision.learned import refine as R
+
+    error_m = _bar_error_m(cfg, shipped, [38, 9], (0.1753, 0.2032))
+    assert error_m() < 0.001
+    monkeypatch.setattr(R, "BAR_OFF_CHECK", False)
+    assert error_m() > 0.003
+
+
+def test_a_bars_extent_at_the_shortest_length_does_not_move_its_first_fit(cfg, shipped, monkeypatch):
+    """A white bar on a beige table, one end in a puck's shadow: where both long sides run with the
+    top's colour stops at the shadow, at the shortest length searched, and moving the first fit
+    (of the family's length) along it put the bar 1.24 mm off. Such an extent holds the sides, not
+    the ends: within 0.5 mm; used, more than 1 mm off."""
+    from agent.vision.learned import refine as R
+
+    error_m = _bar_error_m(cfg, shipped, [30, 6], (0.2239, 0.0824))
+    assert error_m() < 0.0005
+    monkeypatch.setattr(R, "BAR_SHORT_EXTENT", False)
+    assert error_m() > 0.001

@@ -11,10 +11,16 @@ Heights and walls (the table is the workspace plane z = 0; the camera centre C a
   the bottom edge shows too, displaced by δ = (C − X)·n · t / Hc outside the top edge (the wall
   between them); the side's top edge is where the evidence G(e) + G(e + δ) is best. A rectangle
   (centre, yaw, length, width) is fitted to the top edge points. A first fit turned further from
-  the network's box than the network's error (a dark bar's own shadow, nearly as dark, can hold a
-  side) is fitted again near the box, and the refit kept where more of its top is one colour
-  (`off_top_share`). A bar's extent longer than any bar of the family is not used unless its fit
-  is short (a shadow as dark as the bar lets the long sides run on past an end).
+  the network's box than the network's error, or with its top not of one colour (a bar's own
+  shadow can hold a side: a dark one's nearly as dark as the bar, or a wall of the table's colour
+  on the other side lets both sides move onto it), is fitted again near the box, and the refit
+  kept where more of its top is one colour (`off_top_share`). A bar's extent longer than any bar
+  of the family is not used unless its fit is short (a shadow as dark as the bar lets the long
+  sides run on past an end); one at the shortest length searched (an end in a shadow across the
+  top changes the top's colour there) does not move a first fit of the family's length. An end
+  facing the camera whose end face has the top's colour shows a single edge, the face's foot δ
+  outside the top's end: it is moved in by δ where the colour just past it is the table's and could
+  not be the end face (`end_on_its_foot`).
 - puck (a standing cylinder of height t): the same on radial lines; the bottom rim appears as a
   circle shifted towards the foot; a circle is fitted to the top rim points.
 - rod (a cylinder of diameter d lying on its side): its two long silhouette lines are tangent to
@@ -118,6 +124,16 @@ BAR_TURN_MAX_RAD = math.radians(3.0)  # a box's first fit turned further than th
 BAR_TOP_GRID = (11, 5)  # ... has its top sampled on this grid (along, across; 84 % and 76 % of its size) ...
 BAR_OFF_TOL = (12.0, 0.06)  # ... a sample off the top's median colour by more than this (grey levels + share of its brightest channel) ...
 BAR_OFF_GAIN = 0.03  # ... and is fitted again near the network's box, the refit kept where this share less of its top is off
+BAR_OFF_CHECK = True  # ... or whose top is off its colour by that share or more, too
+BAR_SHORT_EXTENT = True  # a long box's extent at the shortest length searched does not move a first fit of the family's length
+BAR_FOOT_CHECK = True  # a long box's end facing the camera may have been taken at its end face's foot ...
+FOOT_MIN_M = 0.0015  # ... where that face shows this wide or wider (the top's plane) ...
+FOOT_EDGE_SHARE = 0.3  # ... with no other edge there than the end's (this share of its gradient, at the face's other edge) ...
+FOOT_PAST_TOL = 20.0  # ... the stretch just past the end the colour further past within this (grey levels) ...
+FOOT_SHADE_TOL = (6.0, 0.03)  # ... and not the top's colour scaled (a face's shading) within this (+ share of its brightest channel)
+FOOT_SHADE_K = (0.25, 1.5)  # ... by a factor in this range (a wall's light over a top's: the ambient light's share at least, and a light 35 deg high or more)
+FOOT_LINES = 7  # lines along the axis across the end, over this share of the width:
+FOOT_ACROSS = 0.6
 TWO_COLOURS = True
 TWO_COLOUR_AT = (2, 12)  # samples (EXTENT_STEP_M) inside each end of a rod's extent ...
 TWO_COLOUR_TOL = 40.0  # ... whose colours differ by more than this: its body and its cap
@@ -463,6 +479,59 @@ def off_top_share(sp: EdgeSampler, x_m: float, y_m: float, yaw_rad: float, lengt
     return float((np.abs(col - med).max(axis=1) > BAR_OFF_TOL[0] + BAR_OFF_TOL[1] * float(med.max())).mean())
 
 
+def end_on_its_foot(sp: EdgeSampler, out: Refined, nominal_length_m: float, others: tuple[Box, ...] = ()
+                    ) -> Refined:
+    """A long box's end whose end face the camera sees (width δ in the top's plane): where that face
+    has the top's colour, the top's end edge does not show, and the face's foot (δ further out) is
+    taken for the end — the part comes out δ long and δ/2 off. The image there shows one edge, the
+    top's colour inside and the table's outside; it is the foot where the colour just outside is
+    not the top's colour under another shading (a scaled copy: what an end face of the part's
+    colour would look like) and is what lies further out (the table) — the end is then moved in by
+    δ, unless the part would come out shorter than the family's tolerance or the end is against
+    another part's box (its colour is not the table's). An end whose face has its own colour shows
+    both of its edges, and is left as it is."""
+    t_m = out.z_m
+    u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
+    v = np.array([-u[1], u[0]])
+    c = np.array([out.x_m, out.y_m])
+    for sign in (1.0, -1.0):
+        n = sign * u
+        e = c + n * out.length_m / 2
+        delta = max(0.0, float((sp.C[:2] - e) @ n)) * t_m / sp.C[2]
+        if (delta < FOOT_MIN_M or out.length_m - delta < (1 - SIZE_TOL) * nominal_length_m - LENGTH_MARGIN_M
+                or _blocked(e, others, HIDDEN_MARGIN_M)):
+            continue  # (one end at most faces the camera)
+        a = np.linspace(-FOOT_ACROSS, FOOT_ACROSS, FOOT_LINES) * out.width_m / 2
+        origins = e + a[:, None] * v
+        dirs = np.repeat(n[None], FOOT_LINES, 0)
+        s = np.arange(-0.008, delta + 0.003 + DS_M / 2, DS_M)
+        col = sp.line_colours(origins, dirs, s, t_m)
+        g = kernels.magnitude(col, DS_M)
+
+        def edge_at(x: float, g=g, s=s) -> float:
+            return _med(g[:, np.abs(s - x) <= 0.0005].max(axis=1))
+
+        def band(lo: float, hi: float, col=col, s=s) -> np.ndarray:
+            return _med0(col[:, (s >= lo) & (s <= hi)].reshape(-1, 3))
+
+        g0 = edge_at(0.0)
+        if g0 <= 0 or max(edge_at(-delta), edge_at(delta)) >= FOOT_EDGE_SHARE * g0:
+            continue  # the face's other edge shows: its end is measured
+        top, outside, past = band(-0.008, -0.004), band(0.0005, delta - 0.0005), band(delta + 0.001, delta + 0.003)
+        k = float(outside @ top) / max(float(top @ top), 1e-9)
+        shaded = (FOOT_SHADE_K[0] <= k <= FOOT_SHADE_K[1]
+                  and float(np.abs(outside - k * top).max()) <= FOOT_SHADE_TOL[0] + FOOT_SHADE_TOL[1] * float(top.max()))
+        if shaded or float(np.abs(outside - past).max()) > FOOT_PAST_TOL:
+            continue  # the colour outside may be the end face's
+        table = _table_beside(sp, c, out.yaw_rad, out.length_m, out.width_m, t_m)[0]
+        if not (table_like(past[None], table)[0] or shadow_like(past[None], table)[0]):
+            continue  # not the table past it (a neighbour nearer the camera may hide the end face)
+        c = c - n * delta / 2
+        return Refined(float(c[0]), float(c[1]), out.z_m, out.yaw_rad, out.length_m - delta, out.width_m,
+                       out.edge_rms_m, out.refined)
+    return out
+
+
 def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float, width: float, t_m: float,
                nominal: tuple[float, float], others: tuple[Box, ...] = (), use_extent: bool = True) -> Refined | None:
     """The rectangle fitted around the network's box — with the top's colour checked inside each
@@ -474,13 +543,16 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
     near = _near(np.array([cx, cy]), np.array([math.cos(yaw), math.sin(yaw)]), length / 2, width / 2, others, NEAR_M)
     fit = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, FIRST_WIN_M, FIRST_WIN_M, by_colour=near)
     long_box = long_footprint(nominal)
-    if fit is not None and long_box and abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD:
-        # turned further than the network's error: a dark part's own shadow, or a neighbour, may
-        # hold a side. Fitted again near the network's box; the refit kept where its top is more one colour
-        again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[1], WIN_M[1], by_colour=True)
-        if again is not None and (off_top_share(sp, *again[:5], t_m) + BAR_OFF_GAIN
-                                  <= off_top_share(sp, *fit[:5], t_m)):
-            fit = again
+    if fit is not None and long_box:
+        # turned further than the network's error, or with its top not of one colour: a part's own
+        # shadow, or a neighbour, may hold a side. Fitted again near the network's box; the refit
+        # kept where its top is more one colour
+        turned = abs(wrap_half(fit[2] - yaw)) > BAR_TURN_MAX_RAD
+        share = off_top_share(sp, *fit[:5], t_m) if turned or BAR_OFF_CHECK else 0.0
+        if turned or share >= BAR_OFF_GAIN:
+            again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, WIN_M[1], WIN_M[1], by_colour=True)
+            if again is not None and off_top_share(sp, *again[:5], t_m) + BAR_OFF_GAIN <= share:
+                fit = again
     if fit is None:
         return None
     cx, cy, yaw, length, width, rms = fit
@@ -496,7 +568,11 @@ def refine_box(sp: EdgeSampler, cx: float, cy: float, yaw: float, length: float,
             # longer than any part of the family (run on into a shadow as dark as the bar), with a fit that is not short
             ran_on = (BAR_EXTENT_IN_TOL and ext_len > (1 + SIZE_TOL) * nominal[0] + LENGTH_MARGIN_M + EXTENT_STEP_M
                       and length >= (1 - SIZE_TOL) * nominal[0] + BAR_FIT_SHORT_M)
-            if not ran_on and (abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M):
+            # at the shortest length searched (an end faint, hidden or in a shadow across the top), with a
+            # first fit within the family's length: the extent holds its sides, not its ends
+            held = (BAR_SHORT_EXTENT and ext.short
+                    and (1 - SIZE_TOL) * nominal[0] - LENGTH_MARGIN_M <= length <= (1 + SIZE_TOL) * nominal[0] + LENGTH_MARGIN_M)
+            if not ran_on and not held and (abs(shift) > EXTENT_AGREE_M or abs(ext_len - length) > 2 * EXTENT_AGREE_M):
                 cx, cy, length, end_win, moved = cx + shift * u[0], cy + shift * u[1], ext_len, EXTENT_WIN_M, True
         if moved:
             again = _fit_rectangle(sp, cx, cy, yaw, length, width, t_m, nominal, end_win, WIN_M[1], by_colour=True)
@@ -1245,5 +1321,7 @@ def refine(sp: EdgeSampler, box: Box, spec: ObjectSpec, others: tuple[Box, ...] 
     if shape == "rod":
         return complete_hidden_end(out, spec.width_m, others)
     if shape != "cylinder" and nominal_long:
+        if BAR_FOOT_CHECK:
+            out = end_on_its_foot(sp, out, nominal[0], others)
         return complete_hidden_end(out, nominal[0], others)
     return out
