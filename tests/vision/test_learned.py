@@ -847,21 +847,6 @@ def test_a_bars_extent_longer_than_any_part_is_not_used(cfg, shipped, monkeypatc
     assert error_m() > 0.003
 
 
-def _bar_error_m(cfg, shipped, key, at):
-    """The rendered scene `key`'s bar at `at` (workspace x, y): a function measuring it (m)."""
-    from agent.vision.camera.scene import render_random
-
-    img, truth = render_random(cfg, np.random.default_rng(key))
-    o = min((o for o in truth.objects if o.label == "bar"), key=lambda o: math.dist(o.position_table_m[:2], at))
-    assert math.dist(o.position_table_m[:2], at) < 0.001
-
-    def error_m():
-        shipped.reset()
-        return min(math.dist(d.position_m[:2], o.position_table_m[:2]) for d in shipped.measure(img) if d.label == "bar")
-
-    return error_m
-
-
 def test_a_bars_end_taken_at_its_end_faces_foot_is_moved_in(cfg, shipped, monkeypatch):
     """A bar's end facing the camera, its end face (3.7 mm wide in the top's plane) lit like its
     top: the top's end edge does not show and the face's foot was taken for the end, the bar 3.6 mm
@@ -869,7 +854,9 @@ def test_a_bars_end_taken_at_its_end_faces_foot_is_moved_in(cfg, shipped, monkey
     by the face's width, within 0.5 mm; without the check, more than 1.5 mm off (measured: 1.99)."""
     from agent.vision.learned import refine as R
 
-    error_m = _bar_error_m(cfg, shipped, [23, 56], (0.3044, 0.2450))
+    def error_m():
+        return _error_at(cfg, shipped, 23, 56, "bar", (0.3044, 0.2450))
+
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "BAR_FOOT_CHECK", False)
     assert error_m() > 0.0015
@@ -883,7 +870,9 @@ def test_a_bars_end_face_of_its_own_colour_shaded_is_not_taken_for_the_table(cfg
     1.2 mm off (measured: 1.45)."""
     from agent.vision.learned import refine as R
 
-    error_m = _bar_error_m(cfg, shipped, [36, 95], (0.3110, 0.1986))
+    def error_m():
+        return _error_at(cfg, shipped, 36, 95, "bar", (0.3110, 0.1986))
+
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "FOOT_SHADE_TOL", (-1.0, 0.0))
     assert error_m() > 0.0012
@@ -897,7 +886,9 @@ def test_a_bars_first_fit_with_its_top_off_its_colour_is_fitted_again_near_its_b
     (measured: 3.91)."""
     from agent.vision.learned import refine as R
 
-    error_m = _bar_error_m(cfg, shipped, [38, 9], (0.1753, 0.2032))
+    def error_m():
+        return _error_at(cfg, shipped, 38, 9, "bar", (0.1753, 0.2032))
+
     assert error_m() < 0.001
     monkeypatch.setattr(R, "BAR_OFF_CHECK", False)
     assert error_m() > 0.003
@@ -910,7 +901,23 @@ def test_a_bars_extent_at_the_shortest_length_does_not_move_its_first_fit(cfg, s
     the ends: within 0.5 mm; used, more than 1 mm off."""
     from agent.vision.learned import refine as R
 
-    error_m = _bar_error_m(cfg, shipped, [30, 6], (0.2239, 0.0824))
+    def error_m():
+        return _error_at(cfg, shipped, 30, 6, "bar", (0.2239, 0.0824))
+
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "BAR_SHORT_EXTENT", False)
     assert error_m() > 0.001
+
+
+def test_a_rods_end_one_disc_too_far_out_on_a_dark_table_is_not_taken(cfg, shipped, monkeypatch):
+    """A magenta rod on a black table, an end facing the camera: a candidate one disc too far out
+    has its top edge on the real disc's bottom edge and the table where its disc would be. The
+    table there is darker than the rod, so the old test (a disc lit at least as the top) let it
+    by, and the rod came out 4 mm long and 2.2 mm off. The black there is darker than a quarter of
+    the rod's magenta, darker than its disc can be in shade (the ambient light reaches it): not a
+    disc, and the end is the real one, within 0.5 mm; without that, more than 1.5 mm off."""
+    from agent.vision.learned import refine as R
+
+    assert _error_at(cfg, shipped, 11, 7, "marker", (0.0810, 0.1485)) < 0.0005
+    monkeypatch.setattr(R, "ROD_DISC_SHADE", False)
+    assert _error_at(cfg, shipped, 11, 7, "marker", (0.0810, 0.1485)) > 0.0015

@@ -109,6 +109,7 @@ END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agr
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
 END_OUT_M = 0.003  # a candidate whose inside is the table this far past it darkened, flat across, is a shadow's end
+ROD_DISC_SHADE = True  # ... or darker than FOOT_SHADE_K[0] of the rod's colour (a disc in shade has the ambient light)
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
@@ -128,9 +129,9 @@ BAR_OFF_CHECK = True  # ... or whose top is off its colour by that share or more
 BAR_SHORT_EXTENT = True  # a long box's extent at the shortest length searched does not move a first fit of the family's length
 BAR_FOOT_CHECK = True  # a long box's end facing the camera may have been taken at its end face's foot ...
 FOOT_MIN_M = 0.0015  # ... where that face shows this wide or wider (the top's plane) ...
-FOOT_EDGE_SHARE = 0.3  # ... with no other edge there than the end's (this share of its gradient, at the face's other edge) ...
-FOOT_PAST_TOL = 20.0  # ... the stretch just past the end the colour further past within this (grey levels) ...
-FOOT_SHADE_TOL = (6.0, 0.03)  # ... and not the top's colour scaled (a face's shading) within this (+ share of its brightest channel)
+FOOT_EDGE_SHARE = 0.3  # ... with no edge δ inside the end (this share of the end's gradient) ...
+FOOT_PAST_TOL = 20.0  # ... the stretch just past it the table, or (no edge δ further out) the colour further past within this ...
+FOOT_SHADE_TOL = (6.0, 0.03)  # ... and not the top's colour scaled (`shaded_copy`: a face's shading) within this (+ share of its brightest channel)
 FOOT_SHADE_K = (0.25, 1.5)  # ... by a factor in this range (a wall's light over a top's: the ambient light's share at least, and a light 35 deg high or more)
 FOOT_LINES = 7  # lines along the axis across the end, over this share of the width:
 FOOT_ACROSS = 0.6
@@ -479,17 +480,27 @@ def off_top_share(sp: EdgeSampler, x_m: float, y_m: float, yaw_rad: float, lengt
     return float((np.abs(col - med).max(axis=1) > BAR_OFF_TOL[0] + BAR_OFF_TOL[1] * float(med.max())).mean())
 
 
+def shaded_copy(bgr: np.ndarray, ref_bgr: np.ndarray) -> np.ndarray:
+    """Is each colour (n, 3) its reference (n, 3) scaled by a factor within FOOT_SHADE_K, within
+    FOOT_SHADE_TOL: what a wall or an end face of a part of the reference's colour, under the
+    same light, can look like?"""
+    x, r = np.asarray(bgr, np.float64), np.asarray(ref_bgr, np.float64)
+    k = (x * r).sum(axis=1) / np.maximum((r * r).sum(axis=1), 1e-9)
+    return ((k >= FOOT_SHADE_K[0]) & (k <= FOOT_SHADE_K[1])
+            & (np.abs(x - k[:, None] * r).max(axis=1) <= FOOT_SHADE_TOL[0] + FOOT_SHADE_TOL[1] * r.max(axis=1)))
+
+
 def end_on_its_foot(sp: EdgeSampler, out: Refined, nominal_length_m: float, others: tuple[Box, ...] = ()
                     ) -> Refined:
     """A long box's end whose end face the camera sees (width δ in the top's plane): where that face
     has the top's colour, the top's end edge does not show, and the face's foot (δ further out) is
-    taken for the end — the part comes out δ long and δ/2 off. The image there shows one edge, the
-    top's colour inside and the table's outside; it is the foot where the colour just outside is
-    not the top's colour under another shading (a scaled copy: what an end face of the part's
-    colour would look like) and is what lies further out (the table) — the end is then moved in by
-    δ, unless the part would come out shorter than the family's tolerance or the end is against
-    another part's box (its colour is not the table's). An end whose face has its own colour shows
-    both of its edges, and is left as it is."""
+    taken for the end — the part comes out δ long and δ/2 off. Then no edge shows δ inside the
+    end, and the colour just outside the end is not the end face's: not the top's colour scaled
+    (`shaded_copy`: what a face of the part's colour looks like under the same light). Where it is
+    the table or its shadow (read beside the part), or, with no edge δ further out, the same colour
+    as there and that the table or its shadow, the end is moved in by δ. Not where the part would
+    come out shorter than the family's tolerance, nor at an end against another part's box (a
+    neighbour nearer the camera may hide the face)."""
     t_m = out.z_m
     u = np.array([math.cos(out.yaw_rad), math.sin(out.yaw_rad)])
     v = np.array([-u[1], u[0]])
@@ -515,17 +526,19 @@ def end_on_its_foot(sp: EdgeSampler, out: Refined, nominal_length_m: float, othe
             return _med0(col[:, (s >= lo) & (s <= hi)].reshape(-1, 3))
 
         g0 = edge_at(0.0)
-        if g0 <= 0 or max(edge_at(-delta), edge_at(delta)) >= FOOT_EDGE_SHARE * g0:
-            continue  # the face's other edge shows: its end is measured
+        if g0 <= 0 or edge_at(-delta) >= FOOT_EDGE_SHARE * g0:
+            continue  # the top's edge shows inside: its end is measured
         top, outside, past = band(-0.008, -0.004), band(0.0005, delta - 0.0005), band(delta + 0.001, delta + 0.003)
-        k = float(outside @ top) / max(float(top @ top), 1e-9)
-        shaded = (FOOT_SHADE_K[0] <= k <= FOOT_SHADE_K[1]
-                  and float(np.abs(outside - k * top).max()) <= FOOT_SHADE_TOL[0] + FOOT_SHADE_TOL[1] * float(top.max()))
-        if shaded or float(np.abs(outside - past).max()) > FOOT_PAST_TOL:
+        if shaded_copy(outside[None], top[None])[0]:
             continue  # the colour outside may be the end face's
         table = _table_beside(sp, c, out.yaw_rad, out.length_m, out.width_m, t_m)[0]
-        if not (table_like(past[None], table)[0] or shadow_like(past[None], table)[0]):
-            continue  # not the table past it (a neighbour nearer the camera may hide the end face)
+
+        def bare(x: np.ndarray, table=table) -> bool:
+            return bool(table_like(x[None], table)[0] or shadow_like(x[None], table)[0])
+
+        if not (bare(outside) or (edge_at(delta) < FOOT_EDGE_SHARE * g0 and float(np.abs(outside - past).max())
+                                  <= FOOT_PAST_TOL and bare(past))):
+            continue  # not the table (or its shadow) outside (a neighbour nearer the camera may hide the end face)
         c = c - n * delta / 2
         return Refined(float(c[0]), float(c[1]), out.z_m, out.yaw_rad, out.length_m - delta, out.width_m,
                        out.edge_rms_m, out.refined)
@@ -920,7 +933,11 @@ def _no_disc(faces: np.ndarray, disc: np.ndarray, inside: np.ndarray, table_bgr:
     shows the rod's colour, or a darker one where it faces away from the light (and may then be
     a dark table's colour); a candidate one disc too far out has its top edge on the real disc's
     bottom edge and the table where its disc would be (a lit disc's top edge hardly shows)."""
-    return faces & table_like(disc, table_bgr) & (disc.sum(axis=1) >= inside.sum(axis=1))
+    lit = disc.sum(axis=1) >= inside.sum(axis=1)
+    if ROD_DISC_SHADE:  # darker than the rod's colour could be in shade
+        x, r = np.asarray(disc, np.float64), np.asarray(inside, np.float64)
+        lit |= (x * r).sum(axis=1) < FOOT_SHADE_K[0] * (r * r).sum(axis=1)
+    return faces & table_like(disc, table_bgr) & lit
 
 
 def _flat_across(middle: np.ndarray, side_a: np.ndarray, side_b: np.ndarray, smooth: bool = False) -> np.ndarray:
