@@ -874,7 +874,7 @@ def test_a_bars_end_face_of_its_own_colour_shaded_is_not_taken_for_the_table(cfg
         return _error_at(cfg, shipped, 36, 95, "bar", (0.3110, 0.1986))
 
     assert error_m() < 0.0005
-    monkeypatch.setattr(R, "FOOT_SHADE_TOL", (-1.0, 0.0))
+    monkeypatch.setattr(R, "WALL_SHADE_TOL", (-1.0, 0.0))
     assert error_m() > 0.0012
 
 

@@ -109,8 +109,8 @@ END_COLOUR_IN_M = (0.0015, 0.005)  # a rod's end: its colour this far inside agr
 END_COLOUR_TOL = 25.0  # ... within this (grey levels, any channel), else the candidate's evidence is cut to a fifth
 END_REF_IN_M = 0.006  # and, past an extent's end, the colour inside an end agrees with the colour this far inside that end
 END_OUT_M = 0.003  # a candidate whose inside is the table this far past it darkened, flat across, is a shadow's end
-ROD_DISC_SHADE = True  # ... or darker than FOOT_SHADE_K[0] of the rod's colour (a disc in shade has the ambient light)
 DISC_MIN_M = 0.0015  # an end disc facing the camera this wide or wider shows the rod's colour, or a darker one
+ROD_DISC_SHADE = True  # ... not darker than WALL_SHADE_K[0] of it (a disc in shade still has the ambient light)
 EXTENT_FREE_M = 0.0015  # a rod's end found within this of its extent's costs nothing ...
 EXTENT_COST_PER_M = 30.0  # ... further, this share of the end's best evidence per metre
 SIZE_TOL = 0.05  # each part is within this share of its nominal size (the scene family's tolerance) ...
@@ -127,12 +127,14 @@ BAR_OFF_TOL = (12.0, 0.06)  # ... a sample off the top's median colour by more t
 BAR_OFF_GAIN = 0.03  # ... and is fitted again near the network's box, the refit kept where this share less of its top is off
 BAR_OFF_CHECK = True  # ... or whose top is off its colour by that share or more, too
 BAR_SHORT_EXTENT = True  # a long box's extent at the shortest length searched does not move a first fit of the family's length
+WALL_SHADE_K = (0.25, 1.5)  # a part's wall (a side, an end face, a rod's disc) is its top's colour scaled by a factor in this
+# range (the ambient light's share at least; a light 35 deg high or more lights a wall at most 1.5 times as a top) ...
+WALL_SHADE_TOL = (6.0, 0.03)  # ... within this (grey levels + share of the brightest channel)
 BAR_FOOT_CHECK = True  # a long box's end facing the camera may have been taken at its end face's foot ...
 FOOT_MIN_M = 0.0015  # ... where that face shows this wide or wider (the top's plane) ...
 FOOT_EDGE_SHARE = 0.3  # ... with no edge δ inside the end (this share of the end's gradient) ...
 FOOT_PAST_TOL = 20.0  # ... the stretch just past it the table, or (no edge δ further out) the colour further past within this ...
-FOOT_SHADE_TOL = (6.0, 0.03)  # ... and not the top's colour scaled (`shaded_copy`: a face's shading) within this (+ share of its brightest channel)
-FOOT_SHADE_K = (0.25, 1.5)  # ... by a factor in this range (a wall's light over a top's: the ambient light's share at least, and a light 35 deg high or more)
+# ... and not the top's colour under a wall's shading (`shaded_copy`)
 FOOT_LINES = 7  # lines along the axis across the end, over this share of the width:
 FOOT_ACROSS = 0.6
 TWO_COLOURS = True
@@ -481,13 +483,13 @@ def off_top_share(sp: EdgeSampler, x_m: float, y_m: float, yaw_rad: float, lengt
 
 
 def shaded_copy(bgr: np.ndarray, ref_bgr: np.ndarray) -> np.ndarray:
-    """Is each colour (n, 3) its reference (n, 3) scaled by a factor within FOOT_SHADE_K, within
-    FOOT_SHADE_TOL: what a wall or an end face of a part of the reference's colour, under the
+    """Is each colour (n, 3) its reference (n, 3) scaled by a factor within WALL_SHADE_K, within
+    WALL_SHADE_TOL: what a wall or an end face of a part of the reference's colour, under the
     same light, can look like?"""
     x, r = np.asarray(bgr, np.float64), np.asarray(ref_bgr, np.float64)
     k = (x * r).sum(axis=1) / np.maximum((r * r).sum(axis=1), 1e-9)
-    return ((k >= FOOT_SHADE_K[0]) & (k <= FOOT_SHADE_K[1])
-            & (np.abs(x - k[:, None] * r).max(axis=1) <= FOOT_SHADE_TOL[0] + FOOT_SHADE_TOL[1] * r.max(axis=1)))
+    return ((k >= WALL_SHADE_K[0]) & (k <= WALL_SHADE_K[1])
+            & (np.abs(x - k[:, None] * r).max(axis=1) <= WALL_SHADE_TOL[0] + WALL_SHADE_TOL[1] * r.max(axis=1)))
 
 
 def end_on_its_foot(sp: EdgeSampler, out: Refined, nominal_length_m: float, others: tuple[Box, ...] = ()
@@ -936,7 +938,7 @@ def _no_disc(faces: np.ndarray, disc: np.ndarray, inside: np.ndarray, table_bgr:
     lit = disc.sum(axis=1) >= inside.sum(axis=1)
     if ROD_DISC_SHADE:  # darker than the rod's colour could be in shade
         x, r = np.asarray(disc, np.float64), np.asarray(inside, np.float64)
-        lit |= (x * r).sum(axis=1) < FOOT_SHADE_K[0] * (r * r).sum(axis=1)
+        lit |= (x * r).sum(axis=1) < WALL_SHADE_K[0] * (r * r).sum(axis=1)
     return faces & table_like(disc, table_bgr) & lit
 
 
