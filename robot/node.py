@@ -71,6 +71,7 @@ class RobotAgent:
         self.counters: collections.Counter[str] = collections.Counter()
         self._stop = threading.Event()
         self._jobs: queue.Queue[str] = queue.Queue()
+        self._held: str | None = None  # a job the worker took as a pause came: the first after the resume
         self.idle = threading.Event()  # set while the worker waits for a job (tests, bench)
         self.board = JobBoard(self.cell_id, journal, bus, self.counters, self.clock)
         self.latency = LatencyRecorder(self.clock)
@@ -226,13 +227,18 @@ class RobotAgent:
                 self.runner.ask_ahead()
             if wait_while_paused(self.pause, stop, self.idle):
                 continue
-            try:
-                delivery_id = self._jobs.get_nowait()
-            except queue.Empty:
-                self.idle.set()
+            delivery_id, self._held = self._held, None
+            if delivery_id is None:
                 try:
-                    delivery_id = self._jobs.get(timeout=0.1)
+                    delivery_id = self._jobs.get_nowait()
                 except queue.Empty:
+                    self.idle.set()
+                    try:
+                        delivery_id = self._jobs.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                if self.pause.paused:  # paused while the worker waited for it: it waits for the resume too
+                    self._held = delivery_id
                     continue
             self.idle.clear()
             rec = self.journal.get(delivery_id)
@@ -257,7 +263,7 @@ class RobotAgent:
         """True once the worker has no job running or queued (for tests and the bench)."""
         deadline = self.clock.monotonic_s() + timeout_s
         while self.clock.monotonic_s() < deadline:
-            if self.idle.is_set() and self._jobs.empty() and self.intake.empty():
+            if self.idle.is_set() and self._jobs.empty() and self._held is None and self.intake.empty():
                 return True
             self._stop.wait(0.01)
         return False

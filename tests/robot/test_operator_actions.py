@@ -4,6 +4,7 @@ SimArm + InMemoryBus: the real RobotAgent and journal, the requests as the view 
 from __future__ import annotations
 
 import sqlite3
+import threading
 
 from robot.journal import Journal
 from schemas import keys
@@ -194,3 +195,37 @@ def test_an_old_journal_gains_the_attempt_column(tmp_path):
         assert j.get("old").attempt == 1
         assert j.retry("old", "anna").attempt == 2
         assert j.past_attempts("old")[0]["reason"] == "x"
+
+
+def test_a_pause_that_lands_while_the_worker_waits_for_a_job_holds_that_job(tmp_path):
+    """The worker waits on its queue for up to a tick; a pause answered "done" in that tick, with a
+    delivery arriving in it too, must still hold the delivery queued (seen in a browser test: the
+    pause at .753 s, the delivery queued at .810 s and picked). The queue's answer here sets the
+    pause as it hands the job over: the job stays queued, the arm does not move, and it is loaded
+    after the resume."""
+    with Rig(tmp_path) as rig:
+        agent, jobs = rig.agent, rig.agent._jobs
+        plain_get = jobs.get
+        waiting = threading.Event()
+
+        def get_as_the_pause_lands(block=True, timeout=None):
+            waiting.set()
+            item = plain_get(block, timeout)
+            agent.pause.set(True, "anna")
+            return item
+
+        jobs.get = get_as_the_pause_lands  # get_nowait goes through it too
+        wait_for(waiting.is_set, 3, what="the worker waiting on its queue through it")
+        rig.see()
+        before = moves(rig)
+        rig.deliver("d1")
+        wait_for(lambda: agent.pause.paused and agent.idle.is_set(), 3, what="paused at the handover, the worker idle")
+        jobs.get = plain_get
+        rig.see()
+        assert rig.journal.get("d1").state == JobState.QUEUED and moves(rig) == before
+        assert not agent.wait_idle(0.2)  # a held job is not idle
+
+        reply = ask(rig, RESUME)
+        assert reply.ok and reply.paused is False
+        rig.see()
+        assert rig.wait_terminal("d1")["state"] == "loaded"
