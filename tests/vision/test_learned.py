@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 import subprocess
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -854,8 +855,7 @@ def test_a_bars_end_taken_at_its_end_faces_foot_is_moved_in(cfg, shipped, monkey
     by the face's width, within 0.5 mm; without the check, more than 1.5 mm off (measured: 1.99)."""
     from agent.vision.learned import refine as R
 
-    def error_m():
-        return _error_at(cfg, shipped, 23, 56, "bar", (0.3044, 0.2450))
+    error_m = partial(_error_at, cfg, shipped, 23, 56, "bar", (0.3044, 0.2450))
 
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "BAR_FOOT_CHECK", False)
@@ -870,8 +870,7 @@ def test_a_bars_end_face_of_its_own_colour_shaded_is_not_taken_for_the_table(cfg
     1.2 mm off (measured: 1.45)."""
     from agent.vision.learned import refine as R
 
-    def error_m():
-        return _error_at(cfg, shipped, 36, 95, "bar", (0.3110, 0.1986))
+    error_m = partial(_error_at, cfg, shipped, 36, 95, "bar", (0.3110, 0.1986))
 
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "WALL_SHADE_TOL", (-1.0, 0.0))
@@ -886,8 +885,7 @@ def test_a_bars_first_fit_with_its_top_off_its_colour_is_fitted_again_near_its_b
     (measured: 3.91)."""
     from agent.vision.learned import refine as R
 
-    def error_m():
-        return _error_at(cfg, shipped, 38, 9, "bar", (0.1753, 0.2032))
+    error_m = partial(_error_at, cfg, shipped, 38, 9, "bar", (0.1753, 0.2032))
 
     assert error_m() < 0.001
     monkeypatch.setattr(R, "BAR_OFF_CHECK", False)
@@ -901,8 +899,7 @@ def test_a_bars_extent_at_the_shortest_length_does_not_move_its_first_fit(cfg, s
     the ends: within 0.5 mm; used, more than 1 mm off."""
     from agent.vision.learned import refine as R
 
-    def error_m():
-        return _error_at(cfg, shipped, 30, 6, "bar", (0.2239, 0.0824))
+    error_m = partial(_error_at, cfg, shipped, 30, 6, "bar", (0.2239, 0.0824))
 
     assert error_m() < 0.0005
     monkeypatch.setattr(R, "BAR_SHORT_EXTENT", False)
@@ -918,6 +915,7 @@ def test_a_rods_end_one_disc_too_far_out_on_a_dark_table_is_not_taken(cfg, shipp
     disc, and the end is the real one, within 0.5 mm; without that, more than 1.5 mm off."""
     from agent.vision.learned import refine as R
 
-    assert _error_at(cfg, shipped, 11, 7, "marker", (0.0810, 0.1485)) < 0.0005
+    error_m = partial(_error_at, cfg, shipped, 11, 7, "marker", (0.0810, 0.1485))
+    assert error_m() < 0.0005
     monkeypatch.setattr(R, "ROD_DISC_SHADE", False)
-    assert _error_at(cfg, shipped, 11, 7, "marker", (0.0810, 0.1485)) > 0.0015
+    assert error_m() > 0.0015
